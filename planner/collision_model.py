@@ -31,6 +31,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_BETA = 100.0  # 1/m
 DEFAULT_GAMMA = 1.0
 DEFAULT_MAX_DISTANCE = 0.02  # m
+DEFAULT_GRID_CELL = 0.003  # m, cell of the nearest-point grid of `depths_fast`
 
 
 class CollisionModelError(PlannerError):
@@ -66,6 +67,9 @@ class SoftCollisionModel:
         self.normals = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self.beta, self.gamma, self.max_distance = float(beta), float(gamma), float(max_distance)
         self._tree = cKDTree(p)
+        self.grid_cell = DEFAULT_GRID_CELL
+        self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None
+        self._coarse_cache: tuple[FloatArray, float, FloatArray] | None = None
 
     @classmethod
     def from_features(cls, features: SurfaceFeatures, **kwargs: float) -> SoftCollisionModel:
@@ -82,6 +86,44 @@ class SoftCollisionModel:
         out[hit] = np.maximum(
             0.0, -np.einsum("ij,ij->i", flat[hit] - self.points[i], self.normals[i])
         )
+        return out.reshape(xa.shape[:-1])
+
+    def _grid(self) -> tuple[FloatArray, float, NDArray[np.intp]]:
+        """Nearest cloud point per cell of a grid over the cloud's box grown by
+        max_distance (-1 where none is within max_distance + a cell diagonal)."""
+        if self._grid_cache is None:
+            h = self.grid_cell
+            lo = self.points.min(axis=0) - self.max_distance - h
+            shape = np.ceil((self.points.max(axis=0) + self.max_distance + h - lo) / h).astype(int)
+            axes = [lo[k] + h * (np.arange(shape[k]) + 0.5) for k in range(3)]
+            centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            reach = self.max_distance + h * np.sqrt(3.0)
+            dist, idx = self._tree.query(centres, k=1, distance_upper_bound=reach)
+            nn = np.where(np.isfinite(dist), idx, -1).astype(np.intp).reshape(*shape)
+            self._grid_cache = (lo, h, nn)
+        return self._grid_cache
+
+    def depths_fast(self, x: ArrayLike) -> FloatArray:
+        """`depths`, with the nearest cloud point looked up in a grid (cell
+        `grid_cell`) instead of a KD-tree: c is then the nearest point of the
+        cell's centre, at most a cell diagonal from the true nearest; the depth is
+        still measured from x to c's tangent plane (on a smooth surface the two
+        planes differ by ~ d^2 * curvature / 2, a few hundredths of a mm)."""
+        lo, h, nn = self._grid()
+        xa = np.asarray(x, dtype=np.float64)
+        flat = xa.reshape(-1, 3)
+        cell = np.floor((flat - lo) / h).astype(np.intp)
+        inside = ((cell >= 0) & (cell < np.asarray(nn.shape))).all(axis=1)
+        out = np.zeros(flat.shape[0])
+        rows = np.flatnonzero(inside)
+        c = cell[rows]
+        j = nn[c[:, 0], c[:, 1], c[:, 2]]
+        hit = j >= 0
+        rows, j = rows[hit], j[hit]
+        d = flat[rows] - self.points[j]
+        near = np.einsum("ij,ij->i", d, d) <= self.max_distance**2
+        rows, j, d = rows[near], j[near], d[near]
+        out[rows] = np.maximum(0.0, -np.einsum("ij,ij->i", d, self.normals[j]))
         return out.reshape(xa.shape[:-1])
 
     def point_penalties(self, x: ArrayLike) -> FloatArray:
@@ -102,6 +144,50 @@ class SoftCollisionModel:
         rows = np.repeat(np.arange(b), flat.shape[1]) * hand.n_links + np.tile(hand.point_link, b)
         out = np.bincount(rows, weights=flat.ravel(), minlength=b * hand.n_links)
         return np.asarray(out.reshape(*lead, hand.n_links))
+
+    def _coarse(self) -> tuple[FloatArray, float, FloatArray]:
+        """A lower bound of the distance to the cloud per cell of a coarse grid."""
+        if self._coarse_cache is None:
+            h = 0.01
+            pad = 0.1  # beyond any link's reach: outside the grid nothing can touch
+            lo = self.points.min(axis=0) - pad
+            shape = np.ceil((self.points.max(axis=0) + pad - lo) / h).astype(int)
+            axes = [lo[k] + h * (np.arange(shape[k]) + 0.5) for k in range(3)]
+            centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            dist, _ = self._tree.query(centres, k=1)
+            self._coarse_cache = (lo, h, (dist - 0.5 * h * np.sqrt(3.0)).reshape(*shape))
+        return self._coarse_cache
+
+    def link_penalties_fast(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:
+        """`link_penalties` with `depths_fast`: only links whose bounding sphere
+        comes within max_distance of the cloud are evaluated (the others have no
+        point in range, so W_i = 0 exactly); points per link by one batched matmul."""
+        t = np.asarray(link_poses_world, dtype=np.float64)
+        nl = hand.n_links
+        if t.shape[-3:] != (nl, 4, 4):
+            raise CollisionModelError(f"link poses must be (..., {nl}, 4, 4), got {t.shape}")
+        flat = t.reshape(-1, nl, 4, 4)
+        out = np.zeros(flat.shape[:2])
+        lo, h, lb = self._coarse()
+        for li in range(nl):
+            pts = hand.points[hand.point_link == li]
+            if not pts.size:
+                continue
+            c = hand.centres[li]
+            rad = float(np.linalg.norm(np.abs(pts - c), axis=1).max())
+            tl = flat[:, li]
+            cw = np.einsum("bij,j->bi", tl[:, :3, :3], c) + tl[:, :3, 3]
+            cell = np.floor((cw - lo) / h).astype(np.intp)
+            ok = ((cell >= 0) & (cell < np.asarray(lb.shape))).all(axis=1)
+            rows = np.flatnonzero(ok)
+            cc = cell[rows]
+            rows = rows[lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance]
+            if not rows.size:
+                continue
+            sel = tl[rows]
+            x = np.matmul(sel[:, :3, :3], pts.T).transpose(0, 2, 1) + sel[:, None, :3, 3]
+            out[rows, li] = np.expm1(self.beta * self.depths_fast(x)).sum(axis=1)
+        return out.reshape(t.shape[:-2])
 
     def log_likelihood(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:
         """log W(h_w, h_c) = -gamma sum_i W_i: link poses (..., L, 4, 4) -> (...)."""

@@ -17,6 +17,7 @@ with a segmented logsumexp.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from itertools import chain
 
@@ -172,6 +173,7 @@ class ObjectDensity:
         with np.errstate(divide="ignore"):
             self._log_w = np.log(w)
         self._tree = cKDTree(self.p)
+        self._pose_tree: cKDTree | None = None
 
     @classmethod
     def from_features(
@@ -193,6 +195,31 @@ class ObjectDensity:
             kappa=kappa,
             sigma_r=sigma_r,
         )
+
+    @classmethod
+    def restore(
+        cls,
+        p: ArrayLike,
+        q: ArrayLike,
+        r: ArrayLike,
+        weights: ArrayLike,
+        *,
+        sigma_p: float,
+        kappa: float,
+        sigma_r: float,
+    ) -> ObjectDensity:
+        """A density with exactly these (saved) kernel arrays: validated as by the
+        constructor, but q and the weights are kept bit for bit instead of being
+        normalised again (a saved model must give the same log-likelihoods)."""
+        d = cls(p, q, r, weights, sigma_p=sigma_p, kappa=kappa, sigma_r=sigma_r)
+        q_ = np.array(q, dtype=np.float64).reshape(d.q.shape)
+        w = np.array(weights, dtype=np.float64).reshape(d.weights.shape)
+        if not (np.allclose(q_, d.q, atol=1e-9) and np.allclose(w, d.weights, rtol=1e-9)):
+            raise DensityError("saved kernel quaternions or weights are not normalised")
+        d.q, d.weights = q_, w
+        with np.errstate(divide="ignore"):
+            d._log_w = np.log(w)
+        return d
 
     def __len__(self) -> int:
         return int(self.p.shape[0])
@@ -247,7 +274,7 @@ class ObjectDensity:
             return out
         if not cutoff > 0:
             raise DensityError(f"cutoff must be positive or None, got {cutoff}")
-        lists = self._tree.query_ball_point(pq, cutoff * self.sigma_p, workers=-1)
+        lists = self._tree.query_ball_point(pq, cutoff * self.sigma_p, workers=_workers())
         counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
         if counts.sum() == 0:
             return out
@@ -261,6 +288,55 @@ class ObjectDensity:
         sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
         with np.errstate(divide="ignore"):
             out[has] = mx_safe + np.log(sums)
+        return out
+
+    def log_pose_density(
+        self, p: FloatArray, q: FloatArray, *, cutoff: float = DEFAULT_CUTOFF
+    ) -> FloatArray:
+        """log sum_j w_j N3(p | p_j) Theta(q | q_j) (no curvature factor) at M poses
+        (p (M,3), q (M,4) unit) -> (M,), -inf where no kernel counts.
+
+        Only kernels within `cutoff` in the joint metric |dp|^2 / sigma_p^2 +
+        kappa |q -+ q_j|^2 count: that is the kernel's exponent, -0.5 * metric
+        (kappa |q - q_j|^2 = 2 kappa (1 - q.q_j)), so each dropped kernel is below
+        exp(-cutoff^2 / 2) of its peak, as in `log_density`, but the cut is on
+        position and orientation together: far fewer pairs than a position ball.
+        One 7-D KD-tree over the kernels and their antipodes (q, -q: the same
+        orientation)."""
+        if not cutoff > 0:
+            raise DensityError(f"cutoff must be positive, got {cutoff}")
+        if self._pose_tree is None:
+            sk = np.sqrt(self.kappa)
+            a = np.hstack([self.p / self.sigma_p, sk * self.q])
+            b = np.hstack([self.p / self.sigma_p, -sk * self.q])
+            self._pose_tree = cKDTree(np.vstack([a, b]))
+        m = p.shape[0]
+        out = np.full(m, -np.inf)
+        if m == 0:
+            return out
+        x = np.hstack([p / self.sigma_p, np.sqrt(self.kappa) * q])
+        lists = self._pose_tree.query_ball_point(x, cutoff, workers=_workers())
+        counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
+        total = int(counts.sum())
+        if total == 0:
+            return out
+        n = len(self)
+        j = np.fromiter(chain.from_iterable(lists), dtype=np.intp, count=total) % n
+        i = np.repeat(np.arange(m), counts)
+        dp = p[i] - self.p[j]
+        t = np.abs(np.einsum("ij,ij->i", q[i], self.q[j]))
+        lk = (
+            self._log_w[j]
+            - 0.5 * np.einsum("ij,ij->i", dp, dp) / self.sigma_p**2
+            + _log_theta_from_dot(t, self.kappa, self._log_c4)
+        )
+        has = counts > 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
+        mx = np.maximum.reduceat(lk, starts)
+        mx_safe = np.where(np.isfinite(mx), mx, 0.0)
+        sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
+        with np.errstate(divide="ignore"):
+            out[has] = mx_safe + np.log(sums) - 1.5 * np.log(2.0 * np.pi * self.sigma_p**2)
         return out
 
     def log_density_features(
@@ -279,6 +355,14 @@ class ObjectDensity:
         q[q[:, 3] < 0] *= -1.0
         r = self.r[j] + rng.normal(scale=self.sigma_r, size=(n, 2))
         return DensitySamples(p=p, q=q, r=r, index=np.asarray(j, dtype=np.intp))
+
+
+def _workers() -> int:
+    """KD-tree query threads: the cores this process may run on (1 when pinned)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return -1
 
 
 def _logsumexp_rows(a: FloatArray) -> FloatArray:
