@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from rpgrip.planner.commands import add_commands as add_planner_commands
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -237,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--seconds", type=float, default=2.0, help="per measurement")
     loop.add_argument("--json", help="write the result here")
     loop.set_defaults(func=_cmd_bench_loop)
+
+    add_planner_commands(sub, bsub)
     return parser
 
 

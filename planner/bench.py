@@ -1,0 +1,237 @@
+"""`rpgrip bench planner`: seconds per grasp-planning query, on one core.
+
+A query: the single-view cloud of a novel object -> surface features -> query
+densities of the 8 trained grasps -> eq. 6 annealing -> the ranked list.
+
+Data (fixed seeds). With source "sim" (default) every cloud is rendered by the
+simulator's depth camera (noise and calibration error on): the demonstrations
+on the objects of the "train" scene (sim/data/objects_train.txt, upright), the
+queries on the objects of the "test" set in the "grasp" scene, table cropped
+(points 5 mm above the top, in the workspace grown by 8 cm). With "synthetic",
+ellipsoids seen from the same camera. The demonstrated hand poses are synthetic:
+the palm top-down over the object, 2 cm above its top, a random yaw and RP angle,
+and each finger closed along a fixed flexion profile until it first comes within
+2 mm of the cloud (what a tendon closing on the object does, kinematically).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_FINGERS, N_FLEXION, N_JOINTS, N_RP
+from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.planner.contact_model import ContactModelError
+from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.grasp_optimisation import (
+    DEFAULT_CUTOFF,
+    DEFAULT_KEEP,
+    DEFAULT_QUERY_KERNELS,
+    DEFAULT_SAMPLES,
+    DEFAULT_STAGES,
+    DEFAULT_STEPS,
+    DEFAULT_TOP_K,
+    OptimisationReport,
+)
+from rpgrip.planner.hand import HandModel
+from rpgrip.planner.model import learn_model, plan_grasps
+
+FloatArray = NDArray[np.float64]
+
+N_GRASPS = 8
+MOTOR = MotorCommand(travel_m={1: 0.012, 2: 0.010, 3: 0.010}, current_a={1: 0.6, 2: 0.4, 3: 0.4})
+# Flexion profile of a closing finger, a in [0, 1]: joints 1..4 (rad).
+_OPEN = np.array([0.0, -30.0, 0.0, 0.0]) * DEG
+_SHUT = np.array([70.0, 50.0, 60.0, 40.0]) * DEG
+
+
+def _pin_one_core() -> dict[str, Any]:
+    """Pin this process to one core and ask BLAS/OpenMP for one thread."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    info: dict[str, Any] = {"threads_env": "OMP/OPENBLAS/MKL_NUM_THREADS=1 (set in-process)"}
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        info["pinned_cpu"] = cpu
+    except (AttributeError, OSError) as e:
+        info["pinned_cpu"] = None
+        info["pin_error"] = str(e)
+    return info
+
+
+def _crop(cloud: FloatArray) -> FloatArray:
+    from rpgrip.sim.scenes import TABLE_TOP_Z
+    from rpgrip.sim.world import workspace_region
+
+    (x0, x1), (y0, y1) = workspace_region(0.08)
+    keep = (cloud[:, 2] > TABLE_TOP_Z + 0.005) & (cloud[:, 0] > x0) & (cloud[:, 0] < x1)
+    keep &= (cloud[:, 1] > y0) & (cloud[:, 1] < y1)
+    return cloud[keep]
+
+
+def sim_cloud(scene: str, spec: Any, seed: int) -> tuple[FloatArray, FloatArray, str]:
+    """The cropped single-view cloud (N,3) of one object in `scene`, the camera
+    position and the object's name."""
+    from rpgrip.sim.world import World
+
+    with World.from_scene(scene, objects=[spec], seed=seed) as w:
+        assert w.camera is not None
+        cloud = _crop(w.camera.point_cloud())
+        cam = np.asarray(w.camera.calibrated_pose.position, dtype=np.float64)
+        name = w.objects()[0].name
+    return cloud, cam, name
+
+
+def synthetic_cloud(seed: int) -> tuple[FloatArray, FloatArray, str]:
+    """A single-view ellipsoid (random axes 15-45 mm) on the table."""
+    from rpgrip.sim.scenes import CAMERA_EYE
+
+    rng = np.random.default_rng(seed)
+    axes = rng.uniform(0.015, 0.045, size=3)
+    centre = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), axes[2]])
+    rot = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi))
+    cam = np.asarray(CAMERA_EYE, dtype=np.float64)
+    d = rng.normal(size=(40000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = rot.apply(d * axes) + centre
+    outward = rot.apply(d / axes)
+    seen = (np.einsum("ij,ij->i", outward, cam - p) > 0) & (p[:, 2] > 0.005)
+    return p[seen], cam, f"ellipsoid_{seed}"
+
+
+def synthetic_hand_pose(
+    cloud: FloatArray, hand: HandModel, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """A top-down demonstration pose (h_w, h_c) over `cloud`, fingers closed to contact."""
+    h_w = np.eye(4)
+    h_w[:3, :3] = (
+        Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)) * Rotation.from_euler("x", np.pi)
+    ).as_matrix()
+    h_w[:3, 3] = [*np.median(cloud[:, :2], axis=0), cloud[:, 2].max() + 0.02]
+    pts = cloud[rng.permutation(len(cloud))[:3000]]
+    a = np.linspace(0.0, 1.0, 41)
+    h_c = np.zeros((a.size, N_JOINTS))
+    h_c[:, :N_RP] = rng.uniform(0.0, 90.0 * DEG, size=N_RP)
+    flex = _OPEN + a[:, None] * (_SHUT - _OPEN)
+    for m in range(N_FINGERS):
+        s = N_RP + m * N_FLEXION
+        h_c[:, s : s + N_FLEXION] = flex
+    links = hand.world_link_poses(h_w, h_c)  # (A, L, 4, 4)
+    dist = hand.signed_distance(links, pts).min(axis=-1)  # (A, L)
+    out = h_c[0].copy()
+    for m in range(N_FINGERS):
+        first = 1 + m * (N_FLEXION + 1)
+        d = dist[:, first : first + N_FLEXION + 1].min(axis=1)
+        k = int(np.argmax(d < 0.002)) if (d < 0.002).any() else a.size - 1
+        s = N_RP + m * N_FLEXION
+        out[s : s + N_FLEXION] = flex[k]
+    return h_w, out
+
+
+def _training(source: str, seed: int, hand: HandModel) -> list[Demonstration]:
+    from rpgrip.sim.objects import object_set
+
+    rng = np.random.default_rng(seed)
+    pool = object_set("train")
+    demos: list[Demonstration] = []
+    k = 0
+    while len(demos) < N_GRASPS and k < 10 * N_GRASPS:
+        if source == "sim":
+            cloud, cam, name = sim_cloud("train", pool[k % len(pool)], seed + 100 + k)
+        else:
+            cloud, cam, name = synthetic_cloud(seed + 100 + k)
+        k += 1
+        h_w, h_c = synthetic_hand_pose(cloud, hand, rng)
+        demo = Demonstration(cloud, cam, h_w, h_c, MOTOR, name)
+        try:  # keep demonstrations whose hand touches the object
+            learn_model([demo], optimise=False)
+        except ContactModelError:
+            continue
+        demos.append(demo)
+    return demos
+
+
+def bench_planner(queries: int = 10, seed: int = 0, source: str = "sim") -> dict[str, Any]:
+    """Median and p90 seconds per planning query (8 grasps, novel objects)."""
+    if source not in ("sim", "synthetic"):
+        raise ValueError(f"source must be 'sim' or 'synthetic', got {source!r}")
+    pin = _pin_one_core()
+    hand = HandModel.from_spec(DEFAULT_SPEC)
+    demos = _training(source, seed, hand)
+    model, _ = learn_model(demos, optimise=False, seed=seed)
+    from rpgrip.sim.objects import object_set
+
+    tests = object_set("test")
+    rows = []
+    for i in range(queries):
+        if source == "sim":
+            cloud, cam, name = sim_cloud("grasp", tests[(seed + i) % len(tests)], seed + i)
+        else:
+            cloud, cam, name = synthetic_cloud(seed + 1000 + i)
+        rep = OptimisationReport()
+        t0 = time.perf_counter()
+        out = plan_grasps(model, cloud, camera=cam, rng=np.random.default_rng(seed + i), report=rep)
+        dt = time.perf_counter() - t0
+        rows.append(
+            {
+                "object": name,
+                "cloud_points": len(cloud),
+                "seconds": dt,
+                "features_s": rep.features_seconds,
+                "query_densities_s": rep.query_seconds,
+                "annealing_s": float(sum(rep.seconds)),
+                "candidates": len(out),
+                "best_log_likelihood": out[0].log_likelihood,
+                "best_grasp": out[0].name,
+            }
+        )
+    secs = np.array([r["seconds"] for r in rows])
+    stage = {
+        k: float(np.median([r[k] for r in rows]))
+        for k in ("features_s", "query_densities_s", "annealing_s")
+    }
+    return {
+        "benchmark": "planner",
+        "what": "seconds per planning query: single-view cloud of a novel object -> ranked grasps",
+        "median_s": float(np.median(secs)),
+        "p90_s": float(np.percentile(secs, 90)),
+        "stage_median_s": stage,
+        "queries": rows,
+        "settings": {
+            "source": source,
+            "data": (
+                "sim depth camera (noise on), train scene objects for demonstrations, test "
+                "objects in the grasp scene for queries, table cropped"
+                if source == "sim"
+                else "synthetic single-view ellipsoids"
+            ),
+            "demonstration_poses": "synthetic: top-down palm, fingers closed to first contact",
+            "trained_grasps": len(model.grasps),
+            "training_objects": [d.object_name for d in demos],
+            "contact_models": sum(len(g.contacts.models) for g in model.grasps),
+            "seed": seed,
+            "n_samples": DEFAULT_SAMPLES,
+            "stages": DEFAULT_STAGES,
+            "steps": DEFAULT_STEPS,
+            "keep": DEFAULT_KEEP,
+            "query_kernels": DEFAULT_QUERY_KERNELS,
+            "cutoff": DEFAULT_CUTOFF,
+            "top_k": DEFAULT_TOP_K,
+            "collision": "soft collision model, grid nearest-point lookup",
+        },
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            **pin,
+        },
+    }

@@ -1,0 +1,144 @@
+"""The planner's `rpgrip` subcommands: learn, plan, bench planner.
+
+Registered on host/cli.py's parser by `add_commands`; each imports its machinery
+when run, so `rpgrip --help` stays instant. Bad input raises the planner's typed
+errors, which `rpgrip` prints as one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def _report_json(rep: Any) -> dict[str, Any]:
+    def fin(x: float) -> float | None:
+        return float(x) if abs(float(x)) != float("inf") and x == x else None
+
+    return {
+        "features_seconds": rep.features_seconds,
+        "query_seconds": rep.query_seconds,
+        "stage_seconds": list(rep.seconds),
+        "stage_samples": list(rep.samples),
+        "stage_best": [fin(v) for v in rep.best],
+        "seed_best": fin(rep.seed_best),
+        "evaluations": rep.evaluations,
+    }
+
+
+def _cmd_learn(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rpgrip.planner.demonstration import Demonstration
+    from rpgrip.planner.model import learn_model
+
+    demos = [Demonstration.load(p) for p in args.demos]
+    model, results = learn_model(
+        demos,
+        optimise=args.optimise,
+        seed=args.seed,
+        report_dir=args.report,
+        files=[Path(p).name for p in args.demos],
+    )
+    out = model.save(args.out)
+    links = sum(len(g.contacts.models) for g in model.grasps)
+    how = "kinaesthetically optimised" if model.optimised else "estimated"
+    print(f"grasp model written to {out}: {len(model.grasps)} grasps, {links} contact models, "
+          f"from the {how} demonstrations")  # fmt: skip
+    for r in results:
+        mass = f"contact mass {r.mass_before:.3f} -> {r.mass_after:.3f}"
+        coll = f"collision {r.total_collision_before:.3f} -> {r.total_collision_after:.3f}"
+        print(f"  {r.name}: {mass}, {coll}")
+    if args.report and results:
+        print(f"kinaesthetic report written to {args.report}/kinaesthetic.json, .png")
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from rpgrip.host.files import write_json_atomic
+    from rpgrip.planner.grasp_optimisation import OptimisationReport
+    from rpgrip.planner.model import GraspModel, candidates_to_json, plan_grasps
+    from rpgrip.planner.pointcloud import load_cloud
+
+    camera = args.camera
+    if camera is None:
+        from rpgrip.sim.scenes import CAMERA_EYE
+
+        camera = list(CAMERA_EYE)
+    model = GraspModel.load(args.model)
+    cloud = load_cloud(args.cloud)
+    rep = OptimisationReport()
+    out = plan_grasps(
+        model,
+        cloud,
+        camera=np.asarray(camera, dtype=np.float64),
+        rng=np.random.default_rng(args.seed),
+        top_k=args.top,
+        report=rep,
+    )
+    result = {
+        "kind": "rpgrip-grasp-candidates",
+        "version": 1,
+        "model": str(args.model),
+        "cloud": str(args.cloud),
+        "camera": [float(v) for v in camera],
+        "seed": args.seed,
+        "report": _report_json(rep),
+        "candidates": candidates_to_json(out),
+    }
+    write_json_atomic(args.out, result)
+    best = out[0]
+    print(f"{len(out)} grasps written to {args.out}; best: {best.name} "
+          f"(log-likelihood {best.log_likelihood:.2f})")  # fmt: skip
+    return 0
+
+
+def _cmd_bench_planner(args: argparse.Namespace) -> int:
+    from rpgrip.planner.bench import bench_planner
+
+    result = bench_planner(queries=args.queries, seed=args.seed, source=args.source)
+    print(json.dumps(result, indent=2, sort_keys=True))
+    if args.json:
+        from rpgrip.host.files import write_json_atomic
+
+        write_json_atomic(args.json, result)
+    return 0
+
+
+def add_commands(sub: Any, bench_sub: Any) -> None:
+    """Register learn and plan on `rpgrip`'s subparsers, planner on `rpgrip bench`'s."""
+    learn = sub.add_parser("learn", help="learn a grasp model from demonstration files")
+    learn.add_argument("demos", nargs="+", help="demonstration .npz files (one grasp each)")
+    learn.add_argument("--out", required=True, help="grasp model .npz to write")
+    learn.add_argument(
+        "--optimise", action="store_true", help="kinaesthetic optimisation (eq. 8) of each demo"
+    )
+    learn.add_argument("--seed", type=int, default=0)
+    learn.add_argument("--report", help="folder for the Fig. 10 report (JSON + PNG)")
+    learn.set_defaults(func=_cmd_learn)
+
+    plan = sub.add_parser("plan", help="ranked grasps for a test object's point cloud")
+    plan.add_argument("--model", required=True, help="grasp model .npz (rpgrip learn)")
+    plan.add_argument("--cloud", required=True, help="the object's cloud, .ply or .pcd, world")
+    plan.add_argument("--camera", type=float, nargs=3, default=None,
+                      metavar=("X", "Y", "Z"),
+                      help="camera position, world frame (default: the cell's camera)")  # fmt: skip
+    plan.add_argument("--top", type=int, default=10, help="how many grasps to keep")
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--out", required=True, help="JSON of the ranked grasps to write")
+    plan.set_defaults(func=_cmd_plan)
+
+    bpl = bench_sub.add_parser("planner", help="seconds per grasp-planning query, one core")
+    bpl.add_argument("--queries", type=int, default=10)
+    bpl.add_argument("--seed", type=int, default=0)
+    bpl.add_argument(
+        "--source",
+        choices=("sim", "synthetic"),
+        default="sim",
+        help="sim depth camera or synthetic",
+    )
+    bpl.add_argument("--json", help="write the result here")
+    bpl.set_defaults(func=_cmd_bench_planner)

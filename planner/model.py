@@ -1,0 +1,378 @@
+"""The saved grasp model: trained grasps plus where they came from; learn and plan.
+
+A `GraspModel` is what `rpgrip learn` writes and `rpgrip plan` reads: the trained
+grasps (`TrainedGrasp`: contact models of the touching links, C^g, the motor
+command, a name) and metadata (kind, format version, the gripper spec's name,
+the demonstrations it was learned from, whether their poses were the estimated
+or the kinaesthetically optimised ones, the learner's parameters).
+
+On disk: one .npz (arrays only, no pickles) with a JSON metadata string inside,
+written to a temporary file next to the target, fsynced and renamed over it (as
+`Demonstration.save`). Every kernel array is stored as float64 bits and restored
+as is (`ObjectDensity.restore`), so a loaded model gives exactly the densities
+it was saved with. Loading a missing, corrupt, other-kind, other-version or
+other-gripper file raises `ModelFileError` (`ModelGripperMismatchError`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
+from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.planner.contact_model import (
+    DEFAULT_DELTA,
+    DEFAULT_LAMBDA,
+    ContactModel,
+    GraspContactModels,
+)
+from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.density import ObjectDensity
+from rpgrip.planner.errors import DensityError, PlannerError
+from rpgrip.planner.features import DEFAULT_RADIUS, DEFAULT_VOXEL_SIZE, compute_features
+from rpgrip.planner.grasp_optimisation import (
+    DEFAULT_CONFIG_SIGMA,
+    DEFAULT_TOP_K,
+    ConfigurationModel,
+    GraspCandidate,
+    OptimisationReport,
+    TrainedGrasp,
+    generate_grasps,
+    learn_grasp,
+)
+from rpgrip.planner.hand import HandModel
+from rpgrip.planner.kinaesthetic import (
+    KinaestheticResult,
+    optimise_demonstration,
+    plot_kinaesthetic,
+    write_report,
+)
+
+FloatArray = NDArray[np.float64]
+
+MODEL_KIND = "rpgrip-grasp-model"
+MODEL_VERSION = 1
+
+
+class ModelError(PlannerError):
+    """A grasp model cannot be built from the given demonstrations or arguments."""
+
+
+class ModelFileError(ModelError):
+    """A grasp-model file is missing, corrupt, of another kind or format version."""
+
+
+class ModelGripperMismatchError(ModelFileError):
+    """The model was learned for another gripper spec than the one asked for."""
+
+
+@dataclass(frozen=True)
+class GraspModel:
+    """Trained grasps and the metadata saying how they were learned."""
+
+    grasps: tuple[TrainedGrasp, ...]
+    gripper: str = DEFAULT_SPEC.name
+    demonstrations: tuple[dict[str, Any], ...] = ()  # {"file", "object"} per grasp
+    optimised: bool = False  # kinaesthetically optimised (eq. 8) or estimated poses
+    learner: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.grasps:
+            raise ModelError("a grasp model needs at least one trained grasp")
+        object.__setattr__(self, "grasps", tuple(self.grasps))
+        object.__setattr__(self, "demonstrations", tuple(dict(d) for d in self.demonstrations))
+
+    def metadata(self) -> dict[str, Any]:
+        return {
+            "kind": MODEL_KIND,
+            "version": MODEL_VERSION,
+            "gripper": self.gripper,
+            "optimised": bool(self.optimised),
+            "demonstrations": list(self.demonstrations),
+            "learner": self.learner,
+            "grasps": [_grasp_meta(g) for g in self.grasps],
+        }
+
+    def arrays(self) -> dict[str, FloatArray]:
+        out: dict[str, FloatArray] = {}
+        for i, g in enumerate(self.grasps):
+            c = g.config
+            out.update({f"g{i}_masses": g.contacts.masses, f"g{i}_supports": g.contacts.supports})
+            out.update({f"g{i}_cmean": c.mean, f"g{i}_csigma": c.sigma})
+            out.update({f"g{i}_clower": c.lower, f"g{i}_cupper": c.upper})
+            for k, m in enumerate(g.contacts.models):
+                d = m.density
+                for a, v in (("p", d.p), ("q", d.q), ("r", d.r), ("w", d.weights)):
+                    out[f"g{i}_m{k}_{a}"] = v
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically to `path` (.npz): temp file, fsync, rename."""
+        out = Path(path)
+        try:
+            meta = json.dumps(self.metadata(), sort_keys=True, allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise ModelError(f"the model's metadata is not JSON-safe: {e}") from e
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+        except OSError as e:
+            raise ModelFileError(f"cannot write grasp model {out}: {e}") from e
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, meta=np.array(meta), **self.arrays())  # type: ignore[arg-type]
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, out)
+        except OSError as e:
+            Path(tmp).unlink(missing_ok=True)
+            raise ModelFileError(f"cannot write grasp model {out}: {e}") from e
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path, *, gripper: str | None = DEFAULT_SPEC.name) -> GraspModel:
+        """Read a file written by `save`. `gripper`: the spec name it must have been
+        learned for (None: any)."""
+        p = Path(path)
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise ModelFileError(f"{p}: no such grasp-model file") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+            raise ModelFileError(f"{p}: not a readable grasp-model file ({e})") from e
+        try:
+            meta = json.loads(str(data["meta"]))
+        except (KeyError, ValueError) as e:
+            raise ModelFileError(f"{p}: no readable metadata ({e})") from e
+        if not isinstance(meta, dict) or meta.get("kind") != MODEL_KIND:
+            got = meta.get("kind") if isinstance(meta, dict) else type(meta).__name__
+            raise ModelFileError(f"{p}: expected a {MODEL_KIND!r} file, found {got!r}")
+        if meta.get("version") != MODEL_VERSION:
+            raise ModelFileError(
+                f"{p}: grasp-model format version {meta.get('version')!r}, this rpgrip reads "
+                f"version {MODEL_VERSION}: learn the model again (rpgrip learn)"
+            )
+        if gripper is not None and meta.get("gripper") != gripper:
+            raise ModelGripperMismatchError(
+                f"{p}: learned for gripper {meta.get('gripper')!r}, not {gripper!r}"
+            )
+        try:
+            grasps = tuple(_grasp_from(i, gm, data) for i, gm in enumerate(meta["grasps"]))
+            return cls(
+                grasps=grasps,
+                gripper=str(meta["gripper"]),
+                demonstrations=tuple(meta.get("demonstrations", ())),
+                optimised=bool(meta.get("optimised", False)),
+                learner=dict(meta.get("learner", {})),
+            )
+        except (ModelError, DensityError) as e:
+            raise ModelFileError(f"{p}: invalid grasp model ({e})") from e
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+            raise ModelFileError(f"{p}: incomplete grasp model ({e!r})") from e
+
+
+def _motor_meta(m: MotorCommand) -> dict[str, dict[str, float]]:
+    return {
+        "travel_m": {str(k): float(v) for k, v in sorted(m.travel_m.items())},
+        "current_a": {str(k): float(v) for k, v in sorted(m.current_a.items())},
+    }
+
+
+def _motor_from(d: dict[str, Any]) -> MotorCommand:
+    return MotorCommand(
+        travel_m={int(k): float(v) for k, v in d["travel_m"].items()},
+        current_a={int(k): float(v) for k, v in d["current_a"].items()},
+    )
+
+
+def _grasp_meta(g: TrainedGrasp) -> dict[str, Any]:
+    return {
+        "name": g.name,
+        "motor": _motor_meta(g.motor),
+        "missing": list(g.contacts.missing),
+        "models": [
+            {
+                "link": int(m.link),
+                "name": m.name,
+                "mass": float(m.mass),
+                "support": float(m.support),
+                "sigma_p": m.density.sigma_p,
+                "kappa": m.density.kappa,
+                "sigma_r": m.density.sigma_r,
+            }
+            for m in g.contacts.models
+        ],
+    }
+
+
+def _grasp_from(i: int, gm: dict[str, Any], data: dict[str, Any]) -> TrainedGrasp:
+    models = []
+    for k, mm in enumerate(gm["models"]):
+        dens = ObjectDensity.restore(
+            data[f"g{i}_m{k}_p"],
+            data[f"g{i}_m{k}_q"],
+            data[f"g{i}_m{k}_r"],
+            data[f"g{i}_m{k}_w"],
+            sigma_p=float(mm["sigma_p"]),
+            kappa=float(mm["kappa"]),
+            sigma_r=float(mm["sigma_r"]),
+        )
+        models.append(
+            ContactModel(
+                int(mm["link"]), str(mm["name"]), dens, float(mm["mass"]), float(mm["support"])
+            )
+        )
+    contacts = GraspContactModels(
+        tuple(models),
+        np.asarray(data[f"g{i}_masses"], dtype=np.float64),
+        np.asarray(data[f"g{i}_supports"], dtype=np.float64),
+        tuple(str(s) for s in gm["missing"]),
+    )
+    config = ConfigurationModel(
+        *(
+            np.asarray(data[f"g{i}_c{a}"], dtype=np.float64)
+            for a in ("mean", "sigma", "lower", "upper")
+        )
+    )
+    for a in (config.mean, config.sigma, config.lower, config.upper):
+        if a.shape != (14,) or not np.isfinite(a).all():
+            raise ModelError(f"grasp {i}: C^g arrays must be 14 finite numbers")
+    return TrainedGrasp(contacts, config, _motor_from(gm["motor"]), str(gm["name"]))
+
+
+# --- learning and planning -------------------------------------------------------------
+
+
+def learn_model(
+    demos: Sequence[Demonstration],
+    *,
+    optimise: bool,
+    seed: int = 0,
+    report_dir: str | Path | None = None,
+    names: Sequence[str] | None = None,
+    files: Sequence[str] | None = None,
+    spec: GripperSpec = DEFAULT_SPEC,
+    config_sigma: float = DEFAULT_CONFIG_SIGMA,
+    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    radius: float = DEFAULT_RADIUS,
+) -> tuple[GraspModel, list[KinaestheticResult]]:
+    """One trained grasp per demonstration (its cloud is the object's cloud).
+
+    optimise: move each demonstrated (h_w, h_c) by the kinaesthetic optimisation
+    (eq. 8, seeded `seed + i`) before learning from it; with `report_dir` the
+    Fig. 10 report (kinaesthetic.json, kinaesthetic.png) is written there.
+    Returns the model and the optimisation results ([] without `optimise`)."""
+    if not demos:
+        raise ModelError("no demonstrations given: learning needs at least one")
+    if names is not None and len(names) != len(demos):
+        raise ModelError(f"{len(names)} grasp names for {len(demos)} demonstrations")
+    if files is not None and len(files) != len(demos):
+        raise ModelError(f"{len(files)} file names for {len(demos)} demonstrations")
+    for d in demos:
+        if d.gripper != spec.name:
+            raise ModelError(
+                f"demonstration of {d.object_name!r} was recorded with gripper {d.gripper!r}, "
+                f"this model is for {spec.name!r}"
+            )
+    hand = HandModel.from_spec(spec)
+    grasps, results, sources = [], [], []
+    for i, d in enumerate(demos):
+        name = names[i] if names is not None else f"{i}:{d.object_name}"
+        # (a copy: the demonstration's arrays are read-only, open3d wants writeable ones)
+        feats = compute_features(np.array(d.cloud), d.camera, voxel_size=voxel_size, radius=radius)
+        h_w, h_c = d.h_w, d.h_c
+        if optimise:
+            res = optimise_demonstration(feats, h_w, h_c, hand, seed=seed + i, name=name)
+            results.append(res)
+            h_w, h_c = res.h_w, res.h_c
+        grasps.append(
+            learn_grasp(feats, h_w, h_c, hand, d.motor, name=name, config_sigma=config_sigma)
+        )
+        sources.append({"file": files[i] if files is not None else None, "object": d.object_name})
+    if report_dir is not None and results:
+        out = Path(report_dir)
+        write_report(results, out / "kinaesthetic.json")
+        plot_kinaesthetic(results, out / "kinaesthetic.png")
+    learner = {
+        "seed": int(seed),
+        "config_sigma": float(config_sigma),
+        "voxel_size": float(voxel_size),
+        "radius": float(radius),
+        "delta": DEFAULT_DELTA,
+        "lambda": DEFAULT_LAMBDA,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    model = GraspModel(tuple(grasps), spec.name, tuple(sources), bool(optimise), learner)
+    return model, results
+
+
+def plan_grasps(
+    model: GraspModel,
+    cloud: ArrayLike,
+    *,
+    camera: ArrayLike,
+    rng: np.random.Generator,
+    top_k: int = DEFAULT_TOP_K,
+    feasible: Callable[[FloatArray], bool] | None = None,
+    report: OptimisationReport | None = None,
+    spec: GripperSpec = DEFAULT_SPEC,
+    **settings: Any,
+) -> list[GraspCandidate]:
+    """Ranked grasps (best first) for a test object's single-view cloud (N,3) seen
+    from `camera` (3,): its surface features, then eq. 6 (`generate_grasps`;
+    `settings` passes its optimiser options). `report.features_seconds` is set."""
+    if model.gripper != spec.name:
+        raise ModelError(f"the model is for gripper {model.gripper!r}, not {spec.name!r}")
+    t0 = time.perf_counter()
+    feats = compute_features(cloud, camera)
+    if report is not None:
+        report.features_seconds = time.perf_counter() - t0
+    return generate_grasps(
+        model.grasps,
+        feats,
+        HandModel.from_spec(spec),
+        rng,
+        top_k=top_k,
+        feasible=feasible,
+        report=report,
+        **settings,
+    )
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def candidates_to_json(candidates: Sequence[GraspCandidate]) -> list[dict[str, Any]]:
+    """A JSON-safe list (non-finite numbers as null), best first."""
+    return [
+        {
+            "rank": k,
+            "grasp": int(c.grasp),
+            "name": c.name,
+            "h_w": [[float(v) for v in row] for row in np.asarray(c.h_w)],
+            "h_c": [float(v) for v in c.h_c],
+            "log_likelihood": _finite(c.log_likelihood),
+            "log_contact": _finite(c.log_contact),
+            "log_config": _finite(c.log_config),
+            "log_collision": _finite(c.log_collision),
+            "link_log_q": {n: _finite(v) for n, v in c.link_log_q.items()},
+            "motor": _motor_meta(c.motor),
+        }
+        for k, c in enumerate(candidates)
+    ]

@@ -1,0 +1,121 @@
+"""The saved grasp model (planner/model.py): round trip, bad files, learn and plan."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from planner_objects import CAMERA, ellipsoid_cloud, pose_error
+from scipy.spatial.transform import Rotation
+
+from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.errors import PlannerError
+from rpgrip.planner.model import (
+    GraspModel,
+    ModelError,
+    ModelFileError,
+    ModelGripperMismatchError,
+    candidates_to_json,
+    learn_model,
+    plan_grasps,
+)
+
+MOTOR = MotorCommand(travel_m={1: 0.012, 2: 0.010, 3: 0.010}, current_a={1: 0.6, 2: 0.4, 3: 0.4})
+FAST = dict(n_samples=800, stages=3, steps=15, query_kernels=3000)
+
+
+def _demo() -> Demonstration:
+    return Demonstration(ellipsoid_cloud(), CAMERA, np.eye(4), np.zeros(14), MOTOR, "ellipsoid")
+
+
+@pytest.fixture(scope="module")
+def model() -> GraspModel:
+    return learn_model([_demo()], optimise=False, files=["demo.npz"])[0]
+
+
+def test_round_trip_gives_the_same_densities(model: GraspModel, tmp_path: Path) -> None:
+    path = model.save(tmp_path / "sub" / "model.npz")
+    assert [p.name for p in path.parent.iterdir()] == ["model.npz"]  # no temporary left
+    back = GraspModel.load(path)
+    assert back.metadata() == model.metadata()
+    assert back.demonstrations == ({"file": "demo.npz", "object": "ellipsoid"},)
+    rng = np.random.default_rng(0)
+    for g0, g1 in zip(model.grasps, back.grasps, strict=True):
+        assert g0.name == g1.name and g0.motor == g1.motor
+        for a in ("mean", "sigma", "lower", "upper"):
+            assert np.array_equal(getattr(g0.config, a), getattr(g1.config, a))
+        assert np.array_equal(g0.contacts.masses, g1.contacts.masses)
+        for m0, m1 in zip(g0.contacts.models, g1.contacts.models, strict=True):
+            d0, d1 = m0.density, m1.density
+            s = d0.sample(500, rng)
+            assert np.array_equal(
+                d0.log_density(s.p, s.q, s.r, cutoff=None),
+                d1.log_density(s.p, s.q, s.r, cutoff=None),
+            )
+            assert np.array_equal(d0.log_pose_density(s.p, s.q), d1.log_pose_density(s.p, s.q))
+
+
+def test_bad_model_files(model: GraspModel, tmp_path: Path) -> None:
+    with pytest.raises(ModelFileError, match="no such"):
+        GraspModel.load(tmp_path / "missing.npz")
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(b"PK\x03\x04 truncated zip")
+    with pytest.raises(ModelFileError):
+        GraspModel.load(bad)
+    arrays = model.arrays()
+    for change, err in (
+        ({"version": 99}, "version 99"),
+        ({"kind": "rpgrip-demonstration"}, "expected"),
+    ):
+        p = tmp_path / "edited.npz"
+        np.savez(p, meta=np.array(json.dumps({**model.metadata(), **change})), **arrays)
+        with pytest.raises(ModelFileError, match=err):
+            GraspModel.load(p)
+    other = GraspModel(model.grasps, gripper="someone-elses-gripper").save(tmp_path / "o.npz")
+    with pytest.raises(ModelGripperMismatchError):
+        GraspModel.load(other)
+    assert GraspModel.load(other, gripper=None).gripper == "someone-elses-gripper"
+    p = tmp_path / "incomplete.npz"
+    np.savez(
+        p,
+        meta=np.array(json.dumps(model.metadata())),
+        **{k: v for k, v in arrays.items() if not k.endswith("_q")},
+    )
+    with pytest.raises(ModelFileError, match="incomplete"):
+        GraspModel.load(p)
+    assert issubclass(ModelFileError, PlannerError)
+    with pytest.raises(ModelError):
+        learn_model([], optimise=False)
+
+
+def test_optimised_learning_writes_the_report(tmp_path: Path) -> None:
+    m, results = learn_model([_demo()], optimise=True, report_dir=tmp_path / "rep")
+    assert m.optimised and len(results) == 1
+    assert results[0].objective_after >= results[0].objective_before
+    rep = json.loads((tmp_path / "rep" / "kinaesthetic.json").read_text())
+    assert len(rep["demonstrations"]) == 1
+    assert (tmp_path / "rep" / "kinaesthetic.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_plan_on_the_moved_object_returns_the_demonstrated_grasp(model: GraspModel) -> None:
+    """Same object in a new pose, from its own cloud (features recomputed): the top
+    grasp relative to the object is the demonstrated one (h_w = I relative)."""
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_euler("zyx", [50, 0, 0], degrees=True).as_matrix()
+    t[:3, 3] = [0.05, -0.03, 0.0]
+    cloud = ellipsoid_cloud(seed=1)  # another sample of the surface, seen as before
+    rot = Rotation.from_matrix(t[:3, :3])
+    out = plan_grasps(
+        model, rot.apply(cloud) + t[:3, 3], camera=rot.apply(CAMERA) + t[:3, 3],
+        rng=np.random.default_rng(2), top_k=5, **FAST,
+    )  # fmt: skip
+    dp, ang = pose_error(np.linalg.inv(t) @ out[0].h_w, np.eye(4))
+    assert dp < 0.010 and ang < 20.0, (dp, ang)
+    js = candidates_to_json(out)
+    json.dumps(js, allow_nan=False)
+    assert len(js) == len(out) and js[0]["name"] == model.grasps[0].name
+    assert np.allclose(js[0]["h_w"], out[0].h_w) and len(js[0]["h_c"]) == 14
+    assert set(js[0]["link_log_q"]) == {m.name for m in model.grasps[0].contacts.models}
