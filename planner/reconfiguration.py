@@ -15,21 +15,35 @@ waypoints is the arm's job (`rpgrip.host.motion`).
   rp1 and rp2) from `FixtureGeometry`, one dataclass of named parameters,
   relative to the fixture pose of the work cell (`rpgrip.sim.scenes`).
 - `plan_reconfiguration` selects at most two trajectories (tolerance delta),
-  orders them, cuts each push at f^int(target), adds the rollbacks (waypoints in
-  reverse) and shortens the approach waypoints that consecutive trajectories
-  share. Its output, `ReconfigurationPlan.segments`, is the ordered list of
-  waypoint sequences to execute open loop, each marked approach / push /
-  rollback, every one starting where the previous one ended (paper Fig. 12).
+  orders them, runs each push from f^int(current) to f^int(target), leads the
+  approach to f^int(current) (the pre-contact waypoints carried along, so the
+  finger comes in from the free side whatever the present angle), retreats
+  from the post along the contact normal and rolls the approach back, and
+  shortens the approach waypoints that consecutive trajectories share. Its
+  output, `ReconfigurationPlan.segments`, is the ordered list of waypoint
+  sequences to execute open loop (`rpgrip.planner.reconfigure`), each marked
+  approach / push / rollback, every one starting where the previous one ended
+  (paper Fig. 12).
 
 Push model. Finger m's RP joint turns the finger about its own long axis (+z
-of the finger frame, `rpgrip.host.spec`). The palm points down (palm +z along
-world -z), the straight finger hangs beside the vertical post and touches it
-with a side face (+-y of the finger frame, along the flexion axis, so the push
-does not flex the finger) at `lever_arm` off the finger axis. Rotating the
-palm about that finger's axis while the post holds the finger still changes the
-RP angle one to one, so the palm pose is an exact function of the RP angle:
-the palm centre moves on a circle of radius `palm_radius` and the orientation
-turns at the same rate, hence the paper's linear assumption holds exactly.
+of the finger frame, `rpgrip.host.spec`). The straight finger touches the
+vertical post with a side face (+-y of the finger frame, along the flexion
+axis, so the push does not flex the finger) near its distal link, `lever_arm`
+off the finger axis. The finger axis is tilted `tilt` from vertical about that
+face normal (the face stays parallel to the post's tangent plane; see
+`FixtureGeometry` for why). Rotating the palm about that finger's axis while
+the post holds the finger still changes the RP angle one to one, so the palm
+pose is an exact function of the RP angle: the palm centre moves on a circle
+of radius `palm_radius` and the orientation turns at the same rate, hence the
+paper's linear assumption holds exactly.
+
+Rollback. The paper reverses the push. Here that would turn the joint back:
+turning back, the palm takes the unlatched finger with it (friction), and the
+finger's section spinning in place (corners 12.8 mm off its axis) sweeps
+through the post, whose surface is 11.4 mm from that axis with the defaults,
+so the post drags the finger back. The plan first retreats along the contact
+normal (the pre-contact waypoint at the target angle), then lifts and returns
+to the hover pose.
 """
 
 from __future__ import annotations
@@ -178,6 +192,42 @@ class ReconfigurationTrajectory:
             return w[i + 1]
         return _lerp_pose(w[i], w[i + 1], t)
 
+    def reconfiguration_between(self, h_from: float, h_to: float) -> tuple[Pose, ...]:
+        """The push from f^int(h_from) to f^int(h_to), through the waypoints
+        between: a push starts where the joint is now, not at a^R[0] (there the
+        finger would be put into the post when h_from != h_begin)."""
+        i0, t0 = self._locate(h_from)
+        i1, t1 = self._locate(h_to)
+        if self.increasing != (h_to > h_from) and h_to != h_from:
+            raise RPTargetOutOfRange(
+                f"{self.name}: turns the joint from {self.h_begin / DEG:.0f} towards "
+                f"{self.h_end / DEG:.0f} deg, not from {h_from / DEG:.1f} to {h_to / DEG:.1f}"
+            )
+        w = self.reconfiguration
+        start, end = self.interpolate(h_from), self.interpolate(h_to)
+        first = i0 + 1 if t0 < 1.0 else i0 + 2
+        last = i1 if t1 > 0.0 else i1 - 1
+        out = [start, *w[first : last + 1], end]
+        pruned = [out[0]]
+        for pose in out[1:]:
+            if not poses_close(pose, pruned[-1], 1e-12):
+                pruned.append(pose)
+        return tuple(pruned) if len(pruned) > 1 else (start, start)
+
+    def approach_to(self, h: float) -> tuple[Pose, ...]:
+        """The approach to f^int(h): the first waypoint (shared between
+        trajectories) as it is, every later one carried along with the push
+        start (the same world displacement from f^int(h) as from a^R[0]), so
+        the last step moves into contact from the free side at the joint's
+        present angle."""
+        end = self.interpolate(h)
+        if len(self.approach) == 1:
+            return (end,)
+        ref = _mat(self.reconfiguration[0])
+        moved = [Pose.from_matrix(_mat(a) @ np.linalg.inv(ref) @ _mat(end))
+                 for a in self.approach[1:-1]]  # fmt: skip
+        return (self.approach[0], *moved, end)
+
     def reconfiguration_to(self, h: float) -> tuple[Pose, ...]:
         """The reconfiguration waypoints cut at f^int(h): a^R[0], ..., a*."""
         i, t = self._locate(h)
@@ -197,20 +247,29 @@ class FixtureGeometry:
     """Where and how the fingers are pushed against the fixture post.
 
     Defaults are the work cell's (`rpgrip.sim.scenes`). Yaws are the world
-    angle of the pushed finger's frame +x (it points at the palm axis) while
-    it touches the post; they pick which side of the post the palm stays on
-    and were chosen so the palm stays between the post and the arm base."""
+    angle of the pushed finger's frame +x (before the tilt) while it touches
+    the post; they pick which side of the post the palm stays on and were
+    chosen so the palm stays between the post and the arm base.
+
+    `tilt`: the post stands 0.39 m from the iiwa's base and only 0.16 m high;
+    with the palm straight down just above it the wrist would sit closer to the
+    shoulder than the elbow's 120 deg limit allows (IK finds no solution for
+    any push pose). Tilting the finger axis about the contact normal (finger
+    y) keeps the finger's side face parallel to the post's tangent plane, so
+    the contact is the same face-on-cylinder line, and leans the palm normal
+    towards the arm base, which puts the wrist out of the elbow's way."""
 
     fixture_xy: tuple[float, float] = FIXTURE_POSITION
     fixture_radius: float = FIXTURE_RADIUS
     fixture_top_z: float = TABLE_TOP_Z + FIXTURE_HEIGHT
-    palm_above_fixture: float = 0.110  # m, palm plane above the post top while pushing
-    lever_arm: float = 0.005  # m, contact off the finger axis, along finger -x (outer half)
-    push_overlap: float = 0.0015  # m, the post this much inside the touching distance: presses
+    tilt: float = 30.0 * DEG  # finger axis from vertical, about the contact normal
+    contact_along: float = 0.125  # m, from the finger base along its axis (distal link)
+    contact_depth: float = 0.010  # m, that contact point below the post top
+    lever_arm: float = 0.008  # m, contact off the finger axis, along finger -x (outer half)
+    push_overlap: float = 0.0  # m, the post this much inside the touching distance: presses
     standoff: float = 0.020  # m, pre-contact waypoint backed off along the contact normal
-    clearance: float = 0.040  # m, fingertips this far above the post top above the contact
-    hover_height: float = 0.30  # m, the shared hover pose: palm plane above the post top
-    hover_yaw: float = 0.0 * DEG  # world yaw of palm +x at the hover pose
+    clearance: float = 0.040  # m, every fingertip this far above the post top above the contact
+    hover_height: float = 0.30  # m, the shared hover pose: palm above the post top
     finger_yaw: dict[str, float] = field(
         default_factory=lambda: {
             "rp1_increase": 180.0 * DEG,
@@ -233,6 +292,12 @@ def _rz(a: float) -> NDArray[np.float64]:
     return m
 
 
+def _ry(a: float) -> NDArray[np.float64]:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_euler("y", a).as_matrix()
+    return m
+
+
 def _trans(x: float, y: float, z: float) -> NDArray[np.float64]:
     m = np.eye(4)
     m[:3, 3] = (x, y, z)
@@ -250,28 +315,52 @@ def finger_in_palm(spec: GripperSpec, finger: int, h: float) -> NDArray[np.float
 
 
 def contact_side(finger: int, increasing: bool) -> int:
-    """Which side face (+1: finger +y, -1: finger -y) touches the post.
+    """Which side face (+1: finger +y, -1: finger -y) touches the post: the
+    same one both ways (`contact_x` picks the half of it).
 
-    With the contact at x = -lever_arm, the palm turning by w about the finger
-    axis presses that face into the post when w * (-lever) * side > 0; the held
-    finger then turns by -w relative to the palm, i.e. dh = -rp_direction * w."""
-    d = rp_direction(finger)
-    # increase: w = -d (sign), need w * side < 0 -> side = d; decrease: side = -d
-    return int(d) if increasing else -int(d)
+    The finger is held when the palm's turn w about the finger axis presses the
+    contact (x, side * touch) into the post: w * x * side > 0. The held finger
+    turns by -w relative to the palm, dh = -rp_direction * w, so an increase
+    needs w = -rp_direction: x * side < 0 (x = -lever_arm, side = rp_direction),
+    a decrease x * side > 0 (x = +lever_arm, the same face). Same face both
+    ways: the post sits on the same side of the hand, which keeps the other RP
+    finger clear of it (with the other face it hangs in the way, measured)."""
+    return int(rp_direction(finger))
+
+
+def contact_x(geom: FixtureGeometry, increasing: bool) -> float:
+    """Finger x of the contact: -lever_arm (back half of the face) to increase,
+    +lever_arm (pad half) to decrease; see `contact_side`."""
+    return -geom.lever_arm if increasing else geom.lever_arm
+
+
+def post_in_finger(
+    geom: FixtureGeometry, spec: GripperSpec, side: int, increasing: bool = True
+) -> NDArray[np.float64]:
+    """The point of the post's axis the finger frame is placed by: beside the
+    side face at the touching distance, `lever_arm` off the axis, `contact_along`
+    down the finger (homogeneous, finger frame)."""
+    touch = spec.body.link_width / 2 + geom.fixture_radius - geom.push_overlap
+    return np.array([contact_x(geom, increasing), side * touch, geom.contact_along, 1.0])
+
+
+def pushed_finger_pose(
+    geom: FixtureGeometry, spec: GripperSpec, finger: int, increasing: bool, yaw: float
+) -> NDArray[np.float64]:
+    """World pose of the pushed finger's frame while it touches the post: it
+    does not move during a push (the post holds it), whatever the RP angle."""
+    rot = _rz(yaw) @ _PALM_DOWN @ _ry(geom.tilt)
+    c = rot @ post_in_finger(geom, spec, contact_side(finger, increasing), increasing)
+    target = np.array([*geom.fixture_xy, geom.fixture_top_z - geom.contact_depth])
+    rot[:3, 3] = target - c[:3]
+    return rot
 
 
 def _push_pose(
     geom: FixtureGeometry, spec: GripperSpec, finger: int, increasing: bool, yaw: float, h: float
 ) -> Pose:
     """Palm pose in the world with the finger at RP angle h touching the post."""
-    side = contact_side(finger, increasing)
-    touch = spec.body.link_width / 2 + geom.fixture_radius - geom.push_overlap
-    post_in_finger = np.array([-geom.lever_arm, side * touch])
-    z = geom.fixture_top_z + geom.palm_above_fixture
-    # World pose of the finger frame: axis down, +x at world yaw `yaw`, the post at post_in_finger.
-    rot = _rz(yaw) @ _PALM_DOWN
-    off = rot[:3, :2] @ post_in_finger
-    world_finger = _trans(geom.fixture_xy[0] - off[0], geom.fixture_xy[1] - off[1], z) @ rot
+    world_finger = pushed_finger_pose(geom, spec, finger, increasing, yaw)
     return Pose.from_matrix(world_finger @ np.linalg.inv(finger_in_palm(spec, finger, h)))
 
 
@@ -280,10 +369,35 @@ def _shifted(pose: Pose, d: NDArray[np.float64]) -> Pose:
     return Pose((float(p[0]), float(p[1]), float(p[2])), pose.quaternion)
 
 
-def hover_pose(geom: FixtureGeometry) -> Pose:
-    """The approach waypoint all four trajectories share, above the post."""
-    z = geom.fixture_top_z + geom.hover_height
-    m = _trans(geom.fixture_xy[0], geom.fixture_xy[1], z) @ _rz(geom.hover_yaw) @ _PALM_DOWN
+def _lowest_fingertip(spec: GripperSpec, palm: Pose) -> float:
+    """World z below which no straight fingertip reaches, at any RP angle: the
+    lowest tip centre less the link section's half diagonal."""
+    length = sum(spec.link_lengths)
+    radius = math.hypot(spec.body.link_thickness, spec.body.link_width) / 2
+    m = _mat(palm)
+    r = spec.palm_radius
+    tips = [
+        m @ np.array([r * math.cos(a), r * math.sin(a), length, 1.0]) for a in spec.finger_angles
+    ]
+    return float(min(t[2] for t in tips) - radius)
+
+
+def hover_pose(geom: FixtureGeometry, spec: GripperSpec | None = None) -> Pose:
+    """The approach waypoint all four trajectories share: `hover_height` above
+    the post top, over the middle of the pushes, oriented as their mean (so the
+    lines from it to every push are short rotations)."""
+    spec = spec or GripperSpec()
+    rp = spec.rp
+    poses = []
+    for finger in (1, 2):
+        for inc in (True, False):
+            yaw = geom.finger_yaw[f"rp{finger}_{'increase' if inc else 'decrease'}"]
+            poses += [_push_pose(geom, spec, finger, inc, yaw, h) for h in (rp.lower, rp.upper)]
+    rot = Rotation.from_quat([p.quaternion for p in poses]).mean()
+    xy = np.mean([p.position[:2] for p in poses], axis=0)
+    m = np.eye(4)
+    m[:3, :3] = rot.as_matrix()
+    m[:3, 3] = (xy[0], xy[1], geom.fixture_top_z + geom.hover_height)
     return Pose.from_matrix(m)
 
 
@@ -300,13 +414,14 @@ def make_trajectory(
     push = tuple(_push_pose(geom, spec, finger, increasing, yaw, float(h)) for h in angles)
     # Back off along the contact normal (finger side * y, in the world) for the pre-contact.
     side = contact_side(finger, increasing)
-    finger_world = _mat(push[0]) @ finger_in_palm(spec, finger, h_begin)
-    normal = side * finger_world[:3, 1]
+    normal = side * pushed_finger_pose(geom, spec, finger, increasing, yaw)[:3, 1]
     standoff = _shifted(push[0], -geom.standoff * normal)
-    finger_length = sum(spec.link_lengths)
-    lift = finger_length - geom.palm_above_fixture + geom.clearance
+    # Straight up until every fingertip clears the post top, at any push angle
+    # (approach_to moves this waypoint with the push start).
+    lowest = min(_lowest_fingertip(spec, w) for w in push)
+    lift = max(0.0, geom.fixture_top_z + geom.clearance - lowest)
     above = _shifted(standoff, np.array([0.0, 0.0, lift]))
-    approach = (hover_pose(geom), above, standoff, push[0])
+    approach = (hover_pose(geom, spec), above, standoff, push[0])
     return ReconfigurationTrajectory(
         name, finger, h_begin, h_end, push, approach, geom.rotation_weight
     )
@@ -397,23 +512,40 @@ def _path_length(segments: Sequence[Segment], w: float) -> float:
     return total
 
 
-def _sequence(chosen: Sequence[tuple[ReconfigurationTrajectory, float]]) -> list[Segment]:
-    """Approach, push, rollback per trajectory; shared approach waypoints shortened."""
+def _sequence(chosen: Sequence[tuple[ReconfigurationTrajectory, float, float]]) -> list[Segment]:
+    """Per trajectory: approach, push, retreat, rollback of the approach; the
+    approach waypoints consecutive trajectories share are not repeated.
+
+    The push runs from f^int(current) to f^int(target) and the approach leads
+    to its start (`approach_to`). The rollback does not reverse the push (see
+    the module docstring): it is the approach at the target angle, reversed
+    (retreat along the contact normal, lift, hover)."""
     segs: list[Segment] = []
-    for j, (t, h) in enumerate(chosen):
-        push = t.reconfiguration_to(h)
-        prev = chosen[j - 1][0] if j > 0 else None
-        nxt = chosen[j + 1][0] if j + 1 < len(chosen) else None
-        # Approach: from the last waypoint shared with the previous trajectory's approach.
-        start = 0 if prev is None else max(_common_prefix(prev.approach, t.approach) - 1, 0)
-        app = t.approach[start:]
+    for j, (t, h_from, h_to) in enumerate(chosen):
+        push = t.reconfiguration_between(h_from, h_to)
+        approach = t.approach_to(h_from)
+        leave = t.approach_to(h_to)[::-1]  # f^int(h_to), standoff, ..., hover
+        prev = chosen[j - 1] if j > 0 else None
+        nxt = chosen[j + 1] if j + 1 < len(chosen) else None
+        # Approach: from the last waypoint shared with the previous trajectory's way out.
+        shared = 0 if prev is None else _common_prefix(prev[0].approach_to(prev[2]), approach)
+        app = approach[max(shared - 1, 0) :]
         if len(app) >= 2:
             segs.append(Segment(SegmentKind.APPROACH, t.name, app, f"approach {t.name}"))
-        segs.append(Segment(SegmentKind.PUSH, t.name, push, f"push {t.name} to {h / DEG:.1f} deg"))
-        segs.append(Segment(SegmentKind.ROLLBACK, t.name, push[::-1], f"rollback push {t.name}"))
-        # Rollback of the approach, down to the waypoint shared with the next one's.
-        keep = 0 if nxt is None else max(_common_prefix(t.approach, nxt.approach) - 1, 0)
-        back = t.approach[keep:][::-1]
+        segs.append(
+            Segment(SegmentKind.PUSH, t.name, push, f"push {t.name} to {h_to / DEG:.1f} deg")
+        )
+        if len(leave) < 2:  # no approach to retreat along: the paper's reversed push
+            segs.append(
+                Segment(SegmentKind.ROLLBACK, t.name, push[::-1], f"rollback push {t.name}")
+            )
+            continue
+        segs.append(
+            Segment(SegmentKind.ROLLBACK, t.name, leave[:2], f"retreat {t.name} from the post")
+        )
+        # Then back up the approach, down to the waypoint shared with the next one's.
+        keep = 0 if nxt is None else _common_prefix(t.approach_to(h_to), nxt[0].approach_to(nxt[1]))
+        back = leave[1 : len(leave) - max(keep - 1, 0)]
         if len(back) >= 2:
             segs.append(Segment(SegmentKind.ROLLBACK, t.name, back, f"rollback approach {t.name}"))
     return segs
@@ -427,9 +559,10 @@ def plan_reconfiguration(
     spec: GripperSpec | None = None,
 ) -> ReconfigurationPlan:
     """The ordered arm trajectories that bring the RP joints from `current` to
-    `target` (radians, rp1 first): at most two T_k, each approach (shortened
-    where shared), push cut at f^int(target), rollback, then the approach
-    rolled back. Empty when every joint is within delta of its target."""
+    `target` (radians, rp1 first): at most two T_k, each approach to
+    f^int(current) (shortened where shared), push from f^int(current) to
+    f^int(target), retreat from the post, then the approach rolled back.
+    Empty when every joint is within delta of its target."""
     spec = spec or GripperSpec()
     options = options or PlannerOptions()
     trajectories = default_trajectories(spec=spec) if trajectories is None else tuple(trajectories)
@@ -438,7 +571,7 @@ def plan_reconfiguration(
     if options.snap_to_teeth:
         pitch = spec.rp.tooth_pitch
         tgt = tuple(min(max(round(v / pitch) * pitch, spec.rp.lower), spec.rp.upper) for v in tgt)
-    chosen: list[tuple[ReconfigurationTrajectory, float]] = []
+    chosen: list[tuple[ReconfigurationTrajectory, float, float]] = []
     for j in range(N_RP):
         diff = tgt[j] - cur[j]
         if abs(diff) <= options.delta:
@@ -455,11 +588,11 @@ def plan_reconfiguration(
             raise NoTrajectoryError(
                 f"no trajectory turns rp{j + 1} from {cur[j] / DEG:.1f} to {tgt[j] / DEG:.1f} deg"
             )
-        chosen.append((fits[0], tgt[j]))
+        chosen.append((fits[0], cur[j], tgt[j]))
     if len(chosen) == 2:
         w = chosen[0][0].rotation_weight
         flipped = chosen[::-1]
         if _path_length(_sequence(flipped), w) < _path_length(_sequence(chosen), w) - 1e-9:
             chosen = flipped
     segs = _sequence(chosen)
-    return ReconfigurationPlan(cur, tgt, tuple(t.name for t, _ in chosen), tuple(segs))
+    return ReconfigurationPlan(cur, tgt, tuple(t.name for t, _, _ in chosen), tuple(segs))

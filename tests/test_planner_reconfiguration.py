@@ -87,14 +87,21 @@ def test_push_holds_the_finger_still_against_the_post() -> None:
         ]
         for f in frames[1:]:
             np.testing.assert_allclose(f, frames[0], atol=1e-9)
-        # The post is beside the finger face at the touching distance.
-        post = np.array([*geom.fixture_xy, frames[0][2, 3]])
-        local = np.linalg.inv(frames[0]) @ np.append(post, 1.0)
+        # The post's axis, at the contact height, is beside the finger face at the
+        # touching distance, lever_arm off the finger axis (back half to increase,
+        # pad half to decrease), contact_along down the finger.
+        post = np.array([*geom.fixture_xy, geom.fixture_top_z - geom.contact_depth, 1.0])
+        local = np.linalg.inv(frames[0]) @ post
         touch = SPEC.body.link_width / 2 + geom.fixture_radius - geom.push_overlap
         assert abs(local[1]) == pytest.approx(touch)
-        assert local[0] == pytest.approx(-geom.lever_arm)
-        # Palm pointing down, above the post top.
-        assert frames[0][2, 2] == pytest.approx(-1.0)
+        assert local[0] == pytest.approx(-geom.lever_arm if t.increasing else geom.lever_arm)
+        assert local[2] == pytest.approx(geom.contact_along)
+        # The post stays in the plane of the face: the finger is tilted about the
+        # face normal only, so the whole post axis keeps the touching distance.
+        up = np.linalg.inv(frames[0])[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        assert up[1] == pytest.approx(0.0, abs=1e-12)
+        # Fingers pointing down, tilted by `tilt`; the palm above the post top.
+        assert frames[0][2, 2] == pytest.approx(-math.cos(geom.tilt))
         assert t.reconfiguration[0].position[2] > geom.fixture_top_z
 
 
@@ -118,14 +125,54 @@ def test_one_joint_one_trajectory_and_rollback() -> None:
         SegmentKind.ROLLBACK,
         SegmentKind.ROLLBACK,
     ]
-    app, push, back, app_back = (s.waypoints for s in plan.segments)
-    assert back == push[::-1]
-    assert app_back == app[::-1]
+    app, push, retreat, app_back = (s.waypoints for s in plan.segments)
     t = default_trajectories()[0]
     assert poses_close(push[-1], t.interpolate(45 * DEG))
+    # The way out is the approach at the target angle, reversed: first off the post
+    # along the contact normal (a pure translation), then up and back to the hover.
+    out = t.approach_to(45 * DEG)
+    assert retreat == (out[-1], out[-2])
+    assert retreat[0].quaternion == pytest.approx(retreat[1].quaternion)
+    assert app_back == out[:-1][::-1]
+    assert poses_close(app_back[-1], app[0])
     # Decrease picks the decreasing trajectory.
     plan = plan_reconfiguration([0.0, 80 * DEG], [0.0, 20 * DEG])
     assert plan.selected == ("rp2_decrease",)
+
+
+def test_push_starts_at_the_current_angle_from_the_free_side() -> None:
+    """The push starts at f^int(current), not at a^R[0] (which would put the
+    finger into the post when current != h_begin), and the approach comes in
+    along the contact normal by `standoff` at that angle."""
+    geom = FixtureGeometry()
+    trajs = default_trajectories(geom)
+    for current, target, name in (
+        ([42 * DEG, 0.0], [75 * DEG, 0.0], "rp1_increase"),
+        ([0.0, 63 * DEG], [0.0, 20 * DEG], "rp2_decrease"),
+    ):
+        plan = plan_reconfiguration(current, target, trajs)
+        t = next(x for x in trajs if x.name == name)
+        j = t.joint_index
+        app, push = plan.segments[0].waypoints, plan.segments[1].waypoints
+        assert poses_close(push[0], t.interpolate(current[j]))
+        assert poses_close(push[-1], t.interpolate(target[j]))
+        assert poses_close(app[-1], push[0])
+        # Every push waypoint lies on the trajectory between the two angles.
+        lo, hi = sorted((current[j], target[j]))
+        sign = 1 if t.increasing else -1
+        hs = [t.h_begin + sign * k * geom.step for k in range(len(t.reconfiguration))]
+        inner = [w for w, h in zip(t.reconfiguration, hs, strict=True) if lo + 1e-9 < h < hi - 1e-9]
+        assert list(push[1:-1]) == inner
+        # Last approach step: a translation by `standoff` along the contact normal.
+        d = np.subtract(app[-1].position, app[-2].position)
+        assert np.linalg.norm(d) == pytest.approx(geom.standoff)
+        assert app[-2].quaternion == pytest.approx(app[-1].quaternion)
+        finger = app[-1].matrix @ finger_in_palm(SPEC, t.finger, current[j])
+        normal = finger[:3, 1] * (1 if t.finger == 1 else -1)  # contact_side
+        assert d @ normal == pytest.approx(geom.standoff)
+        # The push start moves with the angle: the same f^int as the old a^R[0]
+        # only when current == h_begin.
+        assert not poses_close(push[0], t.reconfiguration[0], 1e-3)
 
 
 def test_segments_are_continuous() -> None:
@@ -137,7 +184,9 @@ def test_segments_are_continuous() -> None:
         assert poses_close(segs[0].waypoints[0], segs[-1].waypoints[-1], 1e-9)
 
 
-def test_both_joints_fig12_six_trajectories_with_shared_approach() -> None:
+def test_both_joints_fig12_with_shared_approach() -> None:
+    """Fig. 12 with a retreat instead of the reversed push: the second approach
+    starts from the waypoint the two trajectories share (the hover)."""
     plan = plan_reconfiguration([0.0, 0.0], [90 * DEG, 90 * DEG], _shared_four())
     assert plan.selected == ("rp1_increase", "rp2_increase")
     got = [(s.kind, s.trajectory) for s in plan.segments]
@@ -145,10 +194,15 @@ def test_both_joints_fig12_six_trajectories_with_shared_approach() -> None:
         (SegmentKind.APPROACH, "rp1_increase"),
         (SegmentKind.PUSH, "rp1_increase"),
         (SegmentKind.ROLLBACK, "rp1_increase"),
+        (SegmentKind.ROLLBACK, "rp1_increase"),
+        (SegmentKind.APPROACH, "rp2_increase"),
         (SegmentKind.PUSH, "rp2_increase"),
         (SegmentKind.ROLLBACK, "rp2_increase"),
         (SegmentKind.ROLLBACK, "rp2_increase"),
     ]
+    hover = _shared_four()[0].approach[0]
+    assert poses_close(plan.segments[3].waypoints[-1], hover)
+    assert poses_close(plan.segments[4].waypoints[0], hover)
 
 
 def test_both_joints_default_approaches_shortened_at_shared_hover() -> None:
@@ -170,7 +224,8 @@ def test_both_joints_default_approaches_shortened_at_shared_hover() -> None:
     # Between the two pushes the arm goes back only to the shared hover, not beyond.
     assert poses_close(plan.segments[3].waypoints[-1], hover)
     assert poses_close(plan.segments[4].waypoints[0], hover)
-    full = sum(len(t.approach) for t in trajs if t.name in plan.selected) * 2
+    # Each approach in full, each way back up from the retreat (one shorter).
+    full = sum(2 * len(t.approach) - 1 for t in trajs if t.name in plan.selected)
     assert (
         sum(
             len(s.waypoints)
@@ -187,7 +242,21 @@ def test_order_prefers_the_shorter_sequence() -> None:
     # in the shared part, but both orders are valid; the chosen one is not longer.
     plan = plan_reconfiguration([90 * DEG, 90 * DEG], [0.0, 0.0], four)
     assert set(plan.selected) == {"rp1_decrease", "rp2_decrease"}
-    assert len(plan.segments) == 6
+    assert len(plan.segments) == 8
+    flipped = plan_reconfiguration([90 * DEG, 90 * DEG], [0.0, 0.0], four[::-1])
+    length = sum(
+        pose_distance(w[i], w[i + 1], 0.05)
+        for s in plan.segments
+        for w in [s.waypoints]
+        for i in range(len(w) - 1)
+    )
+    other = sum(
+        pose_distance(w[i], w[i + 1], 0.05)
+        for s in flipped.segments
+        for w in [s.waypoints]
+        for i in range(len(w) - 1)
+    )
+    assert length <= other + 1e-9
 
 
 def test_snap_to_latch_teeth() -> None:
