@@ -14,7 +14,7 @@ Tolerances, from the latch (`spec.rp`):
 One simulator for the module (it is the start-up and the pybullet world that
 cost); each test puts the RP joints at its start angles with the physics'
 reset, the test's privilege, and connects afresh. The three cases take about
-30-40 s of wall time on two cores at an unlimited real-time factor.
+40-60 s of wall time on two cores (REAL_TIME_FACTOR).
 """
 
 from __future__ import annotations
@@ -40,6 +40,11 @@ SPEC = GripperSpec()
 SCENE = "workcell"
 BEFORE_LOCK = SPEC.rp.tooth_pitch / 2  # the latch then picks the target tooth
 LOCKED = 0.5 * DEG  # the latch holds its tooth
+# Above real time (the pushes are ~2x faster in wall time), but not flat out: the
+# physics thread then sleeps between steps and the device emulators in the same
+# process answer the servo bus in time on a loaded two-core machine (flat out,
+# a ping at connect timed out under a load of 4).
+REAL_TIME_FACTOR = 1.5
 
 
 def sensed_tolerance(h: float) -> float:
@@ -52,7 +57,7 @@ def sensed_tolerance(h: float) -> float:
 
 @pytest.fixture(scope="module")
 def sim() -> Iterator[Simulator]:
-    with Simulator(SimOptions(scene=SCENE, real_time_factor=0.0)) as s:
+    with Simulator(SimOptions(scene=SCENE, real_time_factor=REAL_TIME_FACTOR)) as s:
         yield s
 
 
@@ -101,6 +106,8 @@ def _run(
         t0 = sim.loop.sim_time
         assert sim.loop.wait_until(t0 + 1.0, timeout=20.0)
         locked = sim.true_joint_angles()[:2]
+        pushed_deg, locked_deg = np.degrees(truth).round(2), np.degrees(locked).round(2)
+        print(f"  truth after the push {pushed_deg}, latched {locked_deg}")
         np.testing.assert_allclose(locked, target, atol=LOCKED)
         teeth = sim.physics.snapshot.rp_tooth
         np.testing.assert_allclose([float(t) for t in teeth if t is not None], target, atol=1e-9)
