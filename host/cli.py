@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from rpgrip.planner.commands import add_commands as add_planner_commands
+from rpgrip.sim.commands import add_commands as add_experiment_commands
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -48,12 +49,6 @@ def _cmd_bench_servo(args: argparse.Namespace) -> int:
 
     _write_json(args.json, bench_servo(rate_hz=args.rate, seconds=args.seconds))
     return 0
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from rpgrip.host.demo import run_demo
-
-    return run_demo(objects=tuple(args.objects), firmware=not args.python_board)
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
@@ -153,13 +148,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="run the most complete pipeline in the simulator")
-    demo.add_argument("--objects", nargs="+", default=["077_rubiks_cube"],
-                      help="YCB names to grasp, one trial each")  # fmt: skip
-    demo.add_argument("--python-board", action="store_true",
-                      help="the Python sensor-board emulator instead of the firmware")  # fmt: skip
-    demo.set_defaults(func=_cmd_demo)
-
     status = sub.add_parser("status", help="check a sensor board and servo bus")
     status.add_argument("--sensor-port", help="serial port of the sensor board")
     status.add_argument("--servo-port", help="serial port of the DYNAMIXEL bus")
@@ -241,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     loop.set_defaults(func=_cmd_bench_loop)
 
     add_planner_commands(sub, bsub)
+    add_experiment_commands(sub, bsub)
     return parser
 
 

@@ -580,6 +580,9 @@ def _path_trajectory(
 # --- the arm --------------------------------------------------------------------------
 
 
+LIMIT_SLACK = 0.01  # rad
+
+
 class Arm:
     """The arm as a script uses it: plan, parameterise, check and execute
     through an `ArmDriver` (the simulator's or a real arm's)."""
@@ -613,7 +616,13 @@ class Arm:
 
     @property
     def q(self) -> FloatArray:
-        return np.array(self.driver.joint_state().q, dtype=float)
+        """The measured joints. A joint that a trajectory ending at its limit left a
+        hair beyond it (tracking error, < LIMIT_SLACK) reads as at the limit, so the
+        next plan can start there; anything further out stays out (and is refused)."""
+        q = np.array(self.driver.joint_state().q, dtype=float)
+        lo, hi = self.model.lower, self.model.upper
+        near = (q > lo - LIMIT_SLACK) & (q < hi + LIMIT_SLACK)
+        return np.where(near, np.clip(q, lo, hi), q)
 
     def solve_ik(self, pose: ArrayLike, frame: str = GRASP_FRAME) -> FloatArray:
         """Collision-free joints for `pose`, the nearest the current joints first."""

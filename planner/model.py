@@ -31,11 +31,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
 from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import (
     DEFAULT_DELTA,
     DEFAULT_LAMBDA,
     ContactModel,
     GraspContactModels,
+    NoContactError,
 )
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.density import ObjectDensity
@@ -270,12 +272,16 @@ def learn_model(
     config_sigma: float = DEFAULT_CONFIG_SIGMA,
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     radius: float = DEFAULT_RADIUS,
+    skip_no_contact: bool = False,
 ) -> tuple[GraspModel, list[KinaestheticResult]]:
     """One trained grasp per demonstration (its cloud is the object's cloud).
 
     optimise: move each demonstrated (h_w, h_c) by the kinaesthetic optimisation
     (eq. 8, seeded `seed + i`) before learning from it; with `report_dir` the
     Fig. 10 report (kinaesthetic.json, kinaesthetic.png) is written there.
+    skip_no_contact: a demonstration whose estimated hand pose touches nothing (the
+    paper's "contact models were not created": a poor h_c estimate) is left out
+    and listed in `learner["skipped"]` instead of failing the whole model.
     Returns the model and the optimisation results ([] without `optimise`)."""
     if not demos:
         raise ModelError("no demonstrations given: learning needs at least one")
@@ -290,7 +296,7 @@ def learn_model(
                 f"this model is for {spec.name!r}"
             )
     hand = HandModel.from_spec(spec)
-    grasps, results, sources = [], [], []
+    grasps, results, sources, skipped = [], [], [], []
     for i, d in enumerate(demos):
         name = names[i] if names is not None else f"{i}:{d.object_name}"
         # (a copy: the demonstration's arrays are read-only, open3d wants writeable ones)
@@ -300,10 +306,22 @@ def learn_model(
             res = optimise_demonstration(feats, h_w, h_c, hand, seed=seed + i, name=name)
             results.append(res)
             h_w, h_c = res.h_w, res.h_c
-        grasps.append(
-            learn_grasp(feats, h_w, h_c, hand, d.motor, name=name, config_sigma=config_sigma)
-        )
+        try:
+            grasp = learn_grasp(
+                feats, h_w, h_c, hand, d.motor, name=name, config_sigma=config_sigma
+            )
+        except NoContactError as exc:
+            if not skip_no_contact:
+                raise
+            skipped.append({"name": name, "object": d.object_name, "reason": str(exc)})
+            continue
+        grasps.append(grasp)
         sources.append({"file": files[i] if files is not None else None, "object": d.object_name})
+    if not grasps:
+        raise ModelError(
+            f"none of the {len(demos)} demonstrations gives a contact model: "
+            + "; ".join(f"{k['name']}: {k['reason']}" for k in skipped)
+        )
     if report_dir is not None and results:
         out = Path(report_dir)
         write_report(results, out / "kinaesthetic.json")
@@ -316,6 +334,7 @@ def learn_model(
         "delta": DEFAULT_DELTA,
         "lambda": DEFAULT_LAMBDA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "skipped": skipped,
     }
     model = GraspModel(tuple(grasps), spec.name, tuple(sources), bool(optimise), learner)
     return model, results
@@ -331,17 +350,29 @@ def plan_grasps(
     feasible: Callable[[FloatArray], bool] | None = None,
     report: OptimisationReport | None = None,
     spec: GripperSpec = DEFAULT_SPEC,
+    support: ArrayLike | None = None,
+    support_normal: ArrayLike = (0.0, 0.0, 1.0),
     **settings: Any,
 ) -> list[GraspCandidate]:
     """Ranked grasps (best first) for a test object's single-view cloud (N,3) seen
     from `camera` (3,): its surface features, then eq. 6 (`generate_grasps`;
-    `settings` passes its optimiser options). `report.features_seconds` is set."""
+    `settings` passes its optimiser options). `support`: points (M,3) of the
+    surface the object stands on (normal `support_normal`), for the collision
+    term only. `report.features_seconds` is set."""
     if model.gripper != spec.name:
         raise ModelError(f"the model is for gripper {model.gripper!r}, not {spec.name!r}")
     t0 = time.perf_counter()
-    feats = compute_features(cloud, camera)
+    feats = compute_features(np.array(cloud, dtype=np.float64), camera)
     if report is not None:
         report.features_seconds = time.perf_counter() - t0
+    if support is not None:
+        # The surface the object stands on joins the soft collision term (eq. 7),
+        # not the features: fingers must not go through the table, nor grasp it.
+        pts = np.asarray(support, dtype=np.float64).reshape(-1, 3)
+        up = np.broadcast_to(np.asarray(support_normal, dtype=np.float64), pts.shape)
+        settings["collision"] = SoftCollisionModel(
+            np.vstack([feats.p, pts]), np.vstack([feats.normals, up])
+        )
     return generate_grasps(
         model.grasps,
         feats,

@@ -223,6 +223,58 @@ class Simulator:
             pos = p.getBasePositionAndOrientation(body, physicsClientId=world.client)[0]
             return np.array(pos)
 
+    def object_pose(self, name: str) -> np.ndarray:
+        """Ground truth: the object's model frame (its mesh's or primitive's axes),
+        moved to its centre of mass, as a 4x4. (pybullet's base orientation is that
+        of the inertia's principal axes, arbitrary for a cube or a sphere.)"""
+        with self.locked() as world:
+            model = world.pose(name).matrix
+        out = model.copy()
+        out[:3, 3] = self.object_centre(name)
+        return out
+
+    def object_aabb(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth: the object's axis-aligned bounding box (lower, upper corners)."""
+        with self.locked() as world:
+            lo, hi = p.getAABB(world.body(name), physicsClientId=world.client)
+        return np.array(lo), np.array(hi)
+
+    def palm_pose(self) -> np.ndarray:
+        """Ground truth: worldMpalm (4x4), to check what the host estimates."""
+        with self.locked() as world:
+            state = p.getLinkState(self.robot, self.physics_link("palm"),
+                                   computeForwardKinematics=True,
+                                   physicsClientId=world.client)  # fmt: skip
+        out = np.eye(4)
+        out[:3, :3] = np.reshape(p.getMatrixFromQuaternion(state[5]), (3, 3))
+        out[:3, 3] = state[4]
+        return out
+
+    def camera_position(self) -> np.ndarray:
+        """Where the depth camera is, as its calibration says (not ground truth)."""
+        with self.locked() as world:
+            if world.camera is None:
+                raise RuntimeError(f"scene {world.scene_name!r} has no camera")
+            return np.array(world.camera.calibrated_pose.position, dtype=float)
+
+    def turn_rp_joints_by_hand(self, angles: Sequence[float]) -> None:
+        """The operator turns the RP joints (rad, rp1 and rp2) by hand while teaching:
+        only allowed with the latches released (tendons slack)."""
+        assert self.world is not None and self.physics is not None and self.robot is not None
+        target = np.asarray(angles, dtype=float).reshape(-1)
+        if target.shape != (2,) or not np.isfinite(target).all():
+            raise ValueError(f"two finite RP angles needed, got {angles!r}")
+        rp = self.options.spec.rp
+        if ((target < rp.lower - 1e-9) | (target > rp.upper + 1e-9)).any():
+            raise ValueError(f"RP angles {np.degrees(target)} deg outside the joints' range")
+        with self.locked() as world:
+            if any(self.physics.rp_locked.values()):
+                raise RuntimeError("the RP latches are engaged: open the gripper first")
+            for k in range(2):
+                joint = self.physics.joint_ids[k]
+                p.resetJointState(self.robot, joint, float(target[k]), 0.0,
+                                  physicsClientId=world.client)  # fmt: skip
+
     def snapshot(self, path: str | Path) -> Path:
         """A PNG of the gripper, the arm and the objects, seen from the front left."""
         with self.locked() as world:

@@ -134,7 +134,7 @@ def test_read_object_list_errors_are_typed(tmp_path):
         object_set("no_such_set")
 
 
-def test_committed_object_sets_fit_the_hand():
+def test_committed_object_sets_are_disjoint_known_and_liftable():
     train, test = object_set("train"), object_set("test")
     assert len(train) == 6 and len(test) == 20
     assert not {s.label for s in train} & {s.label for s in test}

@@ -1,0 +1,125 @@
+"""`rpgrip demo`, `rpgrip record` and `rpgrip bench grasp`: the end-to-end experiment."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+# The small set `make demo` runs: three test objects of different shapes.
+DEMO_OBJECTS = ("ycb:043_phillips_screwdriver", "ycb:011_banana", "ycb:077_rubiks_cube")
+
+
+def _objects(arg: str | None, names: list[str] | None) -> list[Any]:
+    from rpgrip.sim.objects import object_set, parse_object_line
+
+    if names:
+        out = [parse_object_line(n) for n in names]
+        return [o for o in out if o is not None]
+    return object_set(arg or "test")
+
+
+def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
+    from rpgrip.sim.grasp_experiment import ExperimentConfig
+
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    return ExperimentConfig(
+        objects=objects,
+        poses=args.poses,
+        seed=args.seed,
+        models=models,
+        workers=args.workers,
+        firmware=args.firmware,
+        work_dir=Path(args.work_dir),
+        snapshots=args.snapshots,
+        demos=Path(args.demos) if args.demos else None,
+    )
+
+
+def _finish(report: dict[str, Any], work_dir: Path, json_out: str | None) -> None:
+    from rpgrip.host.files import write_json_atomic
+    from rpgrip.sim.grasp_experiment import format_table
+
+    print()
+    print(format_table(report["summary"], report["grasp_names"]))
+    print()
+    for m, s in report["summary"].items():
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in s["median_seconds"].items())
+        print(f"{m}: median seconds per stage: {stages}")
+    print(f"report: {work_dir / 'report.json'}, plot: {work_dir / 'success.png'}, "
+          f"snapshots: {work_dir / 'snapshots'}/ ({report['seconds']['total']:.0f} s)")  # fmt: skip
+    if json_out:
+        write_json_atomic(json_out, report)
+        print(f"JSON: {json_out}")
+
+
+def _cmd_bench_grasp(args: argparse.Namespace) -> int:
+    from rpgrip.sim.grasp_experiment import run_experiment
+
+    config = _config(args, _objects(args.objects, None))
+    report = run_experiment(config)
+    _finish(report, config.work_dir, args.json)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from rpgrip.sim.grasp_experiment import run_experiment
+
+    config = _config(args, _objects(None, list(args.objects)))
+    board = " (sensor board: the real firmware in simavr)" if config.firmware else ""
+    print(f"rpgrip demo: learn {len(config.grasps)} grasps from demonstrations in the "
+          f"simulator, then grasp {len(config.objects)} novel objects{board}")  # fmt: skip
+    report = run_experiment(config)
+    _finish(report, config.work_dir, args.json)
+    ok = all(s["successes"] > 0 for s in report["summary"].values())
+    return 0 if ok else 1
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from rpgrip.sim.grasp_experiment import ExperimentConfig, record_training
+
+    config = ExperimentConfig(objects=[], seed=args.seed, workers=args.workers,
+                              firmware=args.firmware, work_dir=Path(args.work_dir),
+                              grasps=tuple(args.grasps))  # fmt: skip
+    records = record_training(config)
+    print(json.dumps(records, indent=2))
+    return 0 if all(r.get("path") for r in records) else 1
+
+
+def _common(p: argparse.ArgumentParser, work_dir: str, poses: int, snapshots: int) -> None:
+    p.add_argument("--poses", type=int, default=poses, help="random stable poses per object")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--models", default="estimated,optimised",
+                   help="model sets, comma-separated: estimated, optimised")  # fmt: skip
+    p.add_argument("--workers", type=int, default=2, help="trials in parallel")
+    p.add_argument("--firmware", action="store_true",
+                   help="the sensor board is the real firmware in simavr")  # fmt: skip
+    p.add_argument("--work-dir", default=work_dir, help="demonstrations, models, report")
+    p.add_argument("--snapshots", type=int, default=snapshots, help="trials that save PNGs")
+    p.add_argument("--demos", help="use the demonstrations recorded in this folder "
+                   "(grasp<n>.npz, from `rpgrip record`) instead of recording")  # fmt: skip
+    p.add_argument("--json", help="also write the report here")
+
+
+def add_commands(sub: Any, bench_sub: Any) -> None:
+    """Register demo, record and bench grasp on the `rpgrip` parsers."""
+    demo = sub.add_parser("demo", help="the whole pipeline on a few objects in the simulator")
+    demo.add_argument("--objects", nargs="+", default=list(DEMO_OBJECTS),
+                      help="object-list lines (ycb:011_banana, 'box 0.04 0.05 0.1')")  # fmt: skip
+    _common(demo, "build/demo", poses=1, snapshots=6)
+    demo.set_defaults(func=_cmd_demo)
+
+    rec = sub.add_parser("record", help="record the taught demonstrations in the simulator")
+    rec.add_argument("--grasps", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7, 8])
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--workers", type=int, default=2)
+    rec.add_argument("--firmware", action="store_true")
+    rec.add_argument("--work-dir", default="build/grasp", help="demos go to WORK_DIR/demos")
+    rec.set_defaults(func=_cmd_record)
+
+    bg = bench_sub.add_parser("grasp", help="the end-to-end experiment (paper Table 2)")
+    bg.add_argument("--objects", default="test",
+                    help="an object set name (test, train) or an object-list file")  # fmt: skip
+    _common(bg, "build/bench/grasp", poses=3, snapshots=8)
+    bg.set_defaults(func=_cmd_bench_grasp)

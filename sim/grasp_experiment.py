@@ -1,0 +1,591 @@
+"""The end-to-end grasping experiment (paper section V.B, Table 2), in the simulator.
+
+    record  -> the eight taught grasps, each executed and recorded through the
+               real data path (`rpgrip.sim.teaching`)
+    learn   -> two model sets: 'estimated' (as recorded) and 'optimised'
+               (kinaesthetic contact optimisation, eq. 8)
+    trials  -> for every test object, pose and model set: a fresh simulator
+               with the object dropped in a random stable pose (seeded), the
+               single-view cloud, planning, the first reachable grasp, RP
+               reconfiguration against the fixture if needed, approach (OMPL +
+               Ruckig), the learned motor command, RP latches checked, lift
+               10 cm, hold 2 s - judged by the simulator's ground truth
+    report  -> success per training grasp and overall for both model sets,
+               failure reasons, timings per stage, JSON, a plot, snapshots
+
+Every trial and every recording runs in its own process (`python -m
+rpgrip.sim.grasp_experiment job IN OUT`), `workers` at a time: a crash or a
+hang becomes a failed trial with its reason, never a missing one. The host
+side of a trial only uses the SDK (`Arm`, `Gripper`) and the planner; the
+simulator is touched for ground truth and for what an operator does by hand
+while teaching.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rpgrip.host.files import write_json_atomic
+from rpgrip.sim.objects import ObjectSpec, parse_object_line
+
+MODEL_SETS = ("estimated", "optimised")
+DEFAULT_WORK_DIR = Path("build/grasp")
+RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfiguration
+TRIAL_TIMEOUT = 420.0  # s wall, per trial process
+RECORD_TIMEOUT = 240.0
+PUSHED_ON_APPROACH = 0.02  # m: an object moved this much before the grip was hit
+BUS_LATENCY_MS = (
+    50.0  # a timeout, not a delay: the emulated bus shares 2 cores with physics and planner
+)
+
+
+# --- jobs ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial: an object (its object-list line), a pose (seed), a model set."""
+
+    object_line: str
+    object_label: str
+    pose: int
+    seed: int
+    model_set: str
+    model_path: str
+    firmware: bool = False
+    snapshot_dir: str | None = None
+    top_k: int = 10
+
+
+@dataclass
+class TrialResult:
+    object: str
+    pose: int
+    seed: int
+    model_set: str
+    success: bool = False
+    reason: str = ""
+    message: str = ""
+    grasp: int | None = None  # index of the trained grasp the chosen candidate came from
+    grasp_name: str = ""
+    rank: int | None = None  # its rank among the planner's candidates
+    candidates: int = 0
+    rp_target_deg: list[float] = field(default_factory=list)
+    rp_before_deg: list[float] = field(default_factory=list)
+    reconfigured: bool = False
+    raised_mm: float = 0.0  # the grasp raised to clear the table with the open hand
+    lifted_cm: float = 0.0
+    pushed_on_approach_cm: float = 0.0
+    seconds: dict[str, float] = field(default_factory=dict)
+    snapshots: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _Stages:
+    """Wall seconds per named stage of a trial."""
+
+    def __init__(self, out: dict[str, float]) -> None:
+        self.out = out
+
+    def __call__(self, name: str) -> Any:
+        out = self.out
+
+        class _Timer:
+            def __enter__(self) -> None:
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc: object) -> None:
+                out[name] = round(out.get(name, 0.0) + time.perf_counter() - self.t0, 3)
+
+        return _Timer()
+
+
+def run_trial(spec: TrialSpec) -> TrialResult:
+    """One trial, in this process (the worker's entry point)."""
+    from rpgrip.host.arm_driver import SimArmDriver
+    from rpgrip.host.errors import RpgripError
+    from rpgrip.host.gripper import Gripper
+    from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
+    from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.planner.errors import PlannerError
+    from rpgrip.planner.execution import (
+        CAPTURE_Q,
+        GraspExecutionError,
+        approach_and_grip,
+        capture_object_cloud,
+        choose_grasp,
+        support_patch,
+    )
+    from rpgrip.planner.grasp_optimisation import NoFeasibleGraspError
+    from rpgrip.planner.model import GraspModel, plan_grasps
+    from rpgrip.planner.reconfiguration import ReconfigurationError
+    from rpgrip.planner.reconfigure import reconfigure
+    from rpgrip.sim.judge import lift_and_hold
+    from rpgrip.sim.scenes import get_scene, scene_obstacles
+    from rpgrip.sim.simulator import SimOptions, Simulator
+
+    res = TrialResult(spec.object_label, spec.pose, spec.seed, spec.model_set)
+    stage = _Stages(res.seconds)
+    obj = parse_object_line(spec.object_line)
+    assert obj is not None
+    t_all = time.perf_counter()
+    with stage("start"):
+        model = GraspModel.load(spec.model_path)
+        sim = Simulator(
+            SimOptions(scene="grasp", objects=[obj], seed=spec.seed, firmware=spec.firmware)
+        )
+        sim.start()
+    try:
+        ends = sim.endpoints
+        name = sim.object_names()[0]
+        snap = Path(spec.snapshot_dir) if spec.snapshot_dir else None
+        tag = f"{spec.object_label}_p{spec.pose}_{spec.model_set}"
+        with (
+            SimArmDriver(ends.arm_endpoint) as driver,
+            Gripper(ends.sensor_port, ends.servo_port, sensor_model=SensorModel.nominal(),
+                    bus_latency_ms=BUS_LATENCY_MS) as gripper,
+        ):  # fmt: skip
+            arm = Arm(driver, obstacles=scene_obstacles(get_scene("grasp").elements))
+            try:
+                with stage("capture"):
+                    arm.move_to(np.asarray(CAPTURE_Q))
+                    raw = sim.point_cloud()
+                    cloud = capture_object_cloud(raw)
+                    table = support_patch(raw, cloud)
+                    camera = sim.camera_position()
+                with stage("plan"):
+                    candidates = plan_grasps(
+                        model, cloud, camera=camera, support=table,
+                        rng=np.random.default_rng(spec.seed), top_k=spec.top_k,
+                    )  # fmt: skip
+                res.candidates = len(candidates)
+                with stage("choose"):
+                    rank, reach = choose_grasp(arm, candidates)
+                chosen = candidates[rank]
+                res.rank, res.grasp, res.grasp_name = rank, int(chosen.grasp), chosen.name
+                res.raised_mm = round(reach.lift * 1000, 1)
+                rp_now = gripper.joint_state().h_c[:2]
+                res.rp_before_deg = [round(float(v), 1) for v in np.degrees(rp_now)]
+                res.rp_target_deg = [round(float(v), 1) for v in np.degrees(chosen.h_c[:2])]
+                if np.degrees(np.abs(chosen.h_c[:2] - rp_now)).max() > RP_TOLERANCE_DEG:
+                    with stage("reconfigure"):
+                        res.reconfigured = True
+                        reconfigure(arm, gripper, chosen.h_c[:2])
+                start = sim.object_centre(name)
+                with stage("approach_grip"):
+                    approach_and_grip(arm, gripper, reach.pose, chosen.h_c, chosen.motor)
+                pushed = float(np.linalg.norm(sim.object_centre(name) - start))
+                res.pushed_on_approach_cm = round(pushed * 100, 2)
+                if snap is not None:
+                    res.snapshots.append(str(sim.snapshot(snap / f"{tag}_grip.png")))
+                with stage("lift_hold"):
+                    outcome = lift_and_hold(sim, arm, gripper, name)
+                if snap is not None:
+                    res.snapshots.append(str(sim.snapshot(snap / f"{tag}_lifted.png")))
+                res.success, res.lifted_cm = outcome.success, round(outcome.lifted * 100, 2)
+                res.reason = outcome.reason
+                if not outcome.success and pushed > PUSHED_ON_APPROACH:
+                    res.reason = "collision"
+                    res.message = f"the object was pushed {pushed * 100:.1f} cm on the approach"
+            except NoFeasibleGraspError as exc:
+                res.reason, res.message = "no feasible grasp", str(exc)
+            except GraspExecutionError as exc:
+                res.reason, res.message = exc.stage, str(exc)
+            except (ReconfigurationError, PlanningFailed, ExecutionFailed) as exc:
+                # (the approach wraps its own planning errors: these are the push's)
+                res.reason, res.message = "reconfiguration failed", f"{type(exc).__name__}: {exc}"
+            except PlannerError as exc:
+                res.reason, res.message = "planning failed", f"{type(exc).__name__}: {exc}"
+            except RpgripError as exc:
+                res.reason, res.message = "device error", f"{type(exc).__name__}: {exc}"
+    finally:
+        sim.stop()
+        res.seconds["total"] = round(time.perf_counter() - t_all, 3)
+    return res
+
+
+@dataclass(frozen=True)
+class RecordSpec:
+    """One taught grasp to record (by number) on its training object."""
+
+    number: int
+    seed: int
+    out: str
+    firmware: bool = False
+    snapshot_dir: str | None = None
+
+
+def run_record(spec: RecordSpec) -> dict[str, Any]:
+    """Record one taught grasp, in this process (the worker's entry point)."""
+    from rpgrip.host.arm_driver import SimArmDriver
+    from rpgrip.host.gripper import Gripper
+    from rpgrip.host.motion import Arm
+    from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.sim.objects import object_set
+    from rpgrip.sim.scenes import get_scene, scene_obstacles
+    from rpgrip.sim.simulator import SimOptions, Simulator
+    from rpgrip.sim.teaching import record_demonstration, taught_grasps
+
+    taught = taught_grasps([spec.number])[0]
+    objects = [o for o in object_set("train") if o.label == taught.object]
+    if not objects:
+        raise KeyError(f"training object {taught.object!r} is not in objects_train.txt")
+    options = SimOptions(scene="train", objects=objects, seed=spec.seed, firmware=spec.firmware)
+    with Simulator(options) as sim:
+        ends = sim.endpoints
+        with (
+            SimArmDriver(ends.arm_endpoint) as driver,
+            Gripper(ends.sensor_port, ends.servo_port, sensor_model=SensorModel.nominal(),
+                    bus_latency_ms=BUS_LATENCY_MS) as gripper,
+        ):  # fmt: skip
+            arm = Arm(driver, obstacles=scene_obstacles(get_scene("train").elements))
+            _, rec = record_demonstration(
+                sim, arm, gripper, taught, spec.out, snapshots=spec.snapshot_dir
+            )
+    return rec.to_dict()
+
+
+# --- running jobs in worker processes --------------------------------------------------
+
+
+def _run_job(kind: str, payload: dict[str, Any], timeout: float) -> dict[str, Any]:
+    """Run one job in a fresh Python process; its JSON result, or an error record."""
+    with tempfile.TemporaryDirectory(prefix="rpgrip-job-") as tmp:
+        inp, out = Path(tmp) / "in.json", Path(tmp) / "out.json"
+        inp.write_text(json.dumps(payload))
+        cmd = [sys.executable, "-m", "rpgrip.sim.grasp_experiment", "job", kind, str(inp), str(out)]
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            return {"crashed": f"timed out after {timeout:.0f} s"}
+        if proc.returncode != 0 or not out.is_file():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+            return {"crashed": f"exit {proc.returncode}: " + " | ".join(tail)}
+        result: dict[str, Any] = json.loads(out.read_text())
+        return result
+
+
+def run_jobs(
+    kind: str,
+    payloads: Sequence[dict[str, Any]],
+    *,
+    workers: int,
+    timeout: float,
+    on_done: Callable[[int, dict[str, Any]], None] = lambda _i, _r: None,
+) -> list[dict[str, Any]]:
+    """All jobs, `workers` processes at a time, results in input order."""
+    results: list[dict[str, Any]] = [{} for _ in payloads]
+    lock = threading.Lock()
+
+    def one(i: int) -> None:
+        r = _run_job(kind, dict(payloads[i]), timeout)
+        with lock:
+            results[i] = r
+            on_done(i, r)
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        list(pool.map(one, range(len(payloads))))
+    return results
+
+
+class Progress:
+    """A one-line progress bar on stdout (a line per update when not a terminal)."""
+
+    def __init__(self, total: int, label: str, width: int = 30) -> None:
+        self.total, self.label, self.width, self.done = total, label, width, 0
+        self.t0 = time.perf_counter()
+
+    def update(self, note: str) -> None:
+        self.done += 1
+        filled = int(self.width * self.done / max(1, self.total))
+        bar = "#" * filled + "-" * (self.width - filled)
+        elapsed = time.perf_counter() - self.t0
+        print(f"  {self.label} [{bar}] {self.done}/{self.total} {elapsed:5.0f}s  {note}",
+              flush=True)  # fmt: skip
+
+
+# --- the experiment --------------------------------------------------------------------
+
+
+@dataclass
+class ExperimentConfig:
+    objects: list[ObjectSpec]
+    poses: int = 3
+    seed: int = 0
+    models: tuple[str, ...] = MODEL_SETS
+    workers: int = 2
+    firmware: bool = False
+    work_dir: Path = DEFAULT_WORK_DIR
+    grasps: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    snapshots: int = 4  # trials (the first ones) that save PNGs
+    top_k: int = 10
+    demos: Path | None = None  # recorded demonstrations (grasp<n>.npz) to use instead
+
+
+def record_training(config: ExperimentConfig, log: Callable[[str], None] = print) -> list[dict]:
+    """Record the taught grasps into work_dir/demos (one process each)."""
+    demo_dir = config.work_dir / "demos"
+    demo_dir.mkdir(parents=True, exist_ok=True)
+    snap_dir = config.work_dir / "snapshots" / "demos"
+    snap_dir.mkdir(parents=True, exist_ok=True)
+    payloads = [
+        asdict(RecordSpec(n, config.seed * 1000 + n, str(demo_dir / f"grasp{n}.npz"),
+                          config.firmware, str(snap_dir)))
+        for n in config.grasps
+    ]  # fmt: skip
+    bar = Progress(len(payloads), "record")
+
+    def done(i: int, r: dict[str, Any]) -> None:
+        what = r.get("crashed") or r.get("reason", "")
+        bar.update(f"grasp {config.grasps[i]} ({r.get('object', '?')}): {what}")
+
+    return run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
+                    on_done=done)  # fmt: skip
+
+
+def learn_models(
+    config: ExperimentConfig, records: Sequence[dict], log: Callable[[str], None] = print
+) -> dict[str, str]:
+    """The model sets from the recorded demonstrations -> {set name: model path}."""
+    from rpgrip.planner.demonstration import Demonstration
+    from rpgrip.planner.model import learn_model
+
+    paths = [r["path"] for r in records if r.get("path")]
+    if not paths:
+        raise RuntimeError("no demonstration was recorded: nothing to learn from")
+    demos = [Demonstration.load(p) for p in paths]
+    names = [Path(p).stem for p in paths]
+    out: dict[str, str] = {}
+    for m in config.models:
+        if m not in MODEL_SETS:
+            raise ValueError(f"unknown model set {m!r}: use {', '.join(MODEL_SETS)}")
+        t0 = time.perf_counter()
+        model, _ = learn_model(
+            demos, optimise=m == "optimised", seed=config.seed, names=names, files=paths,
+            report_dir=config.work_dir / "kinaesthetic" if m == "optimised" else None,
+            skip_no_contact=True,
+        )  # fmt: skip
+        for k in model.learner.get("skipped", []):
+            log(f"  {m}: {k['name']} left out: {k['reason']}")
+        out[m] = str(model.save(config.work_dir / "models" / f"{m}.npz"))
+        log(f"  learned the {m} models from {len(demos)} demonstrations "
+            f"in {time.perf_counter() - t0:.1f} s -> {out[m]}")  # fmt: skip
+    return out
+
+
+def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[TrialSpec]:
+    snap_dir = config.work_dir / "snapshots" / "trials"
+    specs = []
+    for i, obj in enumerate(config.objects):
+        for pose in range(config.poses):
+            seed = config.seed * 100_000 + i * 100 + pose
+            for m in config.models:
+                k = len(specs)
+                specs.append(
+                    TrialSpec(obj.to_line(), obj.label, pose, seed, m, model_paths[m],
+                              config.firmware,
+                              str(snap_dir) if k < config.snapshots else None, config.top_k)
+                )  # fmt: skip
+    return specs
+
+
+def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Record, learn, run every trial and summarise; the report dict (also JSON)."""
+    t0 = time.perf_counter()
+    config.work_dir.mkdir(parents=True, exist_ok=True)
+    if config.demos is not None:
+        records = [{"grasp": f"grasp{n}", "path": str(config.demos / f"grasp{n}.npz")}
+                   for n in config.grasps]  # fmt: skip
+        missing = [r["path"] for r in records if not Path(r["path"]).is_file()]
+        if missing:
+            raise FileNotFoundError(f"no recorded demonstration {', '.join(missing)}")
+        log(f"using the {len(records)} demonstrations in {config.demos}")
+    else:
+        log(f"recording {len(config.grasps)} demonstrations ({config.workers} workers)")
+        records = record_training(config, log)
+    t_record = time.perf_counter() - t0
+    model_paths = learn_models(config, records, log)
+    t_learn = time.perf_counter() - t0 - t_record
+    specs = trial_specs(config, model_paths)
+    log(f"running {len(specs)} trials: {len(config.objects)} objects x {config.poses} poses x "
+        f"{len(config.models)} model sets ({config.workers} workers)")  # fmt: skip
+    bar = Progress(len(specs), "trials")
+
+    def done(i: int, r: dict[str, Any]) -> None:
+        s = specs[i]
+        what = r.get("crashed") or ("held" if r.get("success") else r.get("reason", ""))
+        bar.update(f"{s.object_label} pose {s.pose} {s.model_set}: {what}")
+
+    raw = run_jobs("trial", [asdict(s) for s in specs], workers=config.workers,
+                   timeout=TRIAL_TIMEOUT, on_done=done)  # fmt: skip
+    results = []
+    for s, r in zip(specs, raw, strict=True):
+        if "crashed" in r:
+            r = TrialResult(s.object_label, s.pose, s.seed, s.model_set, reason="crashed",
+                            message=str(r["crashed"])).to_dict()  # fmt: skip
+        results.append(r)
+    grasp_names = [f"grasp{n}" for n in config.grasps]
+    report = {
+        "bench": "grasp",
+        "objects": [o.label for o in config.objects],
+        "poses": config.poses,
+        "seed": config.seed,
+        "models": list(config.models),
+        "workers": config.workers,
+        "firmware": config.firmware,
+        "demonstrations": list(records),
+        "model_files": model_paths,
+        "grasp_names": grasp_names,
+        "summary": summarise(results, config.models, grasp_names),
+        "trials": results,
+        "seconds": {
+            "record": round(t_record, 1),
+            "learn": round(t_learn, 1),
+            "trials": round(time.perf_counter() - t0 - t_record - t_learn, 1),
+            "total": round(time.perf_counter() - t0, 1),
+        },
+    }
+    write_json_atomic(config.work_dir / "report.json", report)
+    plot_summary(report["summary"], grasp_names, config.work_dir / "success.png")
+    return report
+
+
+# --- the report ------------------------------------------------------------------------
+
+
+def summarise(
+    results: Sequence[dict[str, Any]], models: Sequence[str], grasp_names: Sequence[str]
+) -> dict[str, Any]:
+    """Table 2: per model set, successes / trials per training grasp chosen, overall,
+    failure reasons and median seconds per stage."""
+    out: dict[str, Any] = {}
+    for m in models:
+        rs = [r for r in results if r["model_set"] == m]
+        per_grasp = {}
+        for gname in grasp_names:
+            chosen = [r for r in rs if r.get("grasp_name") == gname]
+            ok = sum(bool(r["success"]) for r in chosen)
+            per_grasp[gname] = {"trials": len(chosen), "successes": ok,
+                                "rate": ok / len(chosen) if chosen else None}  # fmt: skip
+        ok = sum(bool(r["success"]) for r in rs)
+        stages: dict[str, list[float]] = {}
+        for r in rs:
+            for k, v in r.get("seconds", {}).items():
+                stages.setdefault(k, []).append(float(v))
+        out[m] = {
+            "trials": len(rs),
+            "successes": ok,
+            "rate": ok / len(rs) if rs else None,
+            "per_grasp": per_grasp,
+            "failures": dict(Counter(r["reason"] for r in rs if not r["success"])),
+            "reconfigured": sum(bool(r.get("reconfigured")) for r in rs),
+            "median_seconds": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
+            "per_object": {
+                obj: f"{sum(bool(r['success']) for r in rs if r['object'] == obj)}/"
+                f"{sum(1 for r in rs if r['object'] == obj)}"
+                for obj in dict.fromkeys(r["object"] for r in rs)
+            },
+        }
+    return out
+
+
+def format_table(summary: dict[str, Any], grasp_names: Sequence[str]) -> str:
+    """The paper's Table 2 layout: a row per model set, a column per training grasp."""
+    models = list(summary)
+    head = f"{'models':10s} " + " ".join(f"{k + 1:>7d}" for k in range(len(grasp_names)))
+    lines = [head + f" {'all':>9s}"]
+    for m in models:
+        s = summary[m]
+        cells = []
+        for gname in grasp_names:
+            g = s["per_grasp"][gname]
+            cells.append(f"{g['successes']}/{g['trials']}".rjust(7))
+        rate = "" if s["rate"] is None else f" {100 * s['rate']:.0f}%"
+        lines.append(f"{m:10s} " + " ".join(cells) + f" {s['successes']}/{s['trials']}{rate}")
+    lines.append("")
+    lines.append("columns: the training grasp the executed grasp was generated from; "
+                 "cells: held / executed")  # fmt: skip
+    for k, gname in enumerate(grasp_names):
+        lines.append(f"  {k + 1}: {gname}")
+    for m in models:
+        fails = summary[m]["failures"]
+        if fails:
+            lines.append(
+                f"{m} failures: " + ", ".join(f"{k} {v}" for k, v in sorted(fails.items()))
+            )
+    return "\n".join(lines)
+
+
+def plot_summary(summary: dict[str, Any], grasp_names: Sequence[str], path: Path) -> None:
+    """Bars: success rate per training grasp and overall, one colour per model set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = list(summary)
+    labels = [str(k + 1) for k in range(len(grasp_names))] + ["all"]
+    x = np.arange(len(labels))
+    w = 0.8 / max(1, len(models))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for j, m in enumerate(models):
+        s = summary[m]
+        rates = [(g["rate"] or 0.0) * 100 for g in (s["per_grasp"][n] for n in grasp_names)] + [
+            (s["rate"] or 0.0) * 100
+        ]
+        counts = [s["per_grasp"][n]["trials"] for n in grasp_names] + [s["trials"]]
+        bars = ax.bar(x + (j - (len(models) - 1) / 2) * w, rates, w, label=m)
+        for b, n in zip(bars, counts, strict=True):
+            ax.text(b.get_x() + b.get_width() / 2, b.get_height() + 1, str(n),
+                    ha="center", va="bottom", fontsize=7)  # fmt: skip
+    ax.set_xticks(x, labels)
+    ax.set_xlabel("training grasp the executed grasp came from (numbers: trials)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 115)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("grasps held (simulator ground truth)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+# --- worker entry point ----------------------------------------------------------------
+
+
+def _job_main(argv: Sequence[str]) -> int:
+    kind, inp, out = argv
+    payload = json.loads(Path(inp).read_text())
+    if kind == "trial":
+        result = run_trial(TrialSpec(**payload)).to_dict()
+    elif kind == "record":
+        result = run_record(RecordSpec(**payload))
+    else:
+        raise SystemExit(f"unknown job kind {kind!r}")
+    write_json_atomic(out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 2 and sys.argv[1] == "job":
+        sys.exit(_job_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m rpgrip.sim.grasp_experiment job KIND IN.json OUT.json")

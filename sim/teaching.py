@@ -1,0 +1,233 @@
+"""Teaching grasps in the simulator, as an operator would on the real cell.
+
+A `TaughtGrasp` is what the operator decides: which training object, the RP
+joint setting (turned by hand before the grasp), the palm pose relative to the
+object, and the motor command of the grip. `record_demonstration` executes it
+in a running `Simulator` over the real wire and records the demonstration
+through the real data path:
+
+- the point cloud: the depth camera (with its noise and calibration error),
+  the arm out of view, cropped to the workspace above the table;
+- the wrist pose h_w: the arm's measured joints through the host's Pinocchio
+  forward kinematics (not the simulator's ground truth);
+- h_c: the gripper's sensors through the sensor model (with their errors);
+- the motor command: what the servos were told (tendon travel and current).
+
+The operator's privileges, and only those: they see where the object is (its
+ground-truth pose places the hand) and turn the RP joints by hand. After the
+grip, the demonstration is checked the way a trial is (lift 10 cm, hold 2 s,
+judged by ground truth), so a demonstration that would not hold is reported.
+
+The eight grasps of `TRAINING_GRASPS` follow the paper's training grasps 1-8:
+different RP settings, pinch and enveloping grips, different local shapes, on
+the six training objects of sim/data/objects_train.txt.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from rpgrip.host.gripper import Gripper
+from rpgrip.host.motion import Arm
+from rpgrip.host.spec import DEFAULT_SPEC, GRASP_FRAME
+from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.execution import (
+    CAPTURE_Q,
+    PREGRASP_OFFSET,
+    capture_object_cloud,
+    grip_command,
+)
+from rpgrip.sim.judge import lift_and_hold
+from rpgrip.sim.scenes import TABLE_TOP_Z
+from rpgrip.sim.simulator import Simulator
+
+TIP_CLEARANCE = 0.006  # m, open fingertips above the table at the lowest (the planner keeps 5 mm)
+
+
+@dataclass(frozen=True)
+class TaughtGrasp:
+    """One grasp as the operator teaches it.
+
+    The palm pose is given in the object's yaw frame (origin at its centre of
+    mass, x along the object's own x turned about world z only): the palm
+    centre at (`offset_x`, `offset_y`), pointing down (palm normal along world
+    -z), its thumb direction turned by `yaw_deg` about world z, and so low that
+    the fingertips of the open hand reach `tip_depth` below the object's top
+    (never closer than `TIP_CLEARANCE` to the table). `world_aligned`: the frame
+    keeps the world's axes instead (for an object round about its vertical axis,
+    where the operator takes the side facing the robot).
+    """
+
+    number: int
+    object: str
+    description: str
+    rp_deg: tuple[float, float]
+    tip_depth: float  # m below the object's top
+    offset_x: float = 0.0
+    offset_y: float = 0.0
+    yaw_deg: float = 0.0
+    effort: float = 0.4  # fraction of each tendon's current limit
+    travel: float = 1.0  # fraction of each tendon's full travel
+    world_aligned: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"grasp{self.number}_{self.object}"
+
+    def palm_pose(self, object_pose: np.ndarray, object_top: float) -> np.ndarray:
+        """worldMpalm for an object at `object_pose` (4x4, its centre of mass)
+        whose highest point is at z = `object_top`."""
+        yaw = (
+            0.0
+            if self.world_aligned
+            else Rotation.from_matrix(object_pose[:3, :3]).as_euler("ZYX")[0]
+        )
+        frame = Rotation.from_euler("z", yaw)
+        xy = object_pose[:3, 3] + frame.apply([self.offset_x, self.offset_y, 0.0])
+        tips = max(object_top - self.tip_depth, TABLE_TOP_Z + TIP_CLEARANCE)
+        palm = np.eye(4)
+        palm[:3, :3] = (
+            frame
+            * Rotation.from_euler("z", self.yaw_deg, degrees=True)
+            * Rotation.from_euler("x", 180.0, degrees=True)
+        ).as_matrix()
+        palm[:3, 3] = (xy[0], xy[1], tips + sum(DEFAULT_SPEC.link_lengths))
+        return palm
+
+
+# The paper's training grasps 1-8 on the six training objects (sim/data/objects_train.txt).
+PINCH_CENTRE = 0.0095  # m: in a parallel pinch (RP 60/60) the gap's middle is here on palm +x
+TRAINING_GRASPS: tuple[TaughtGrasp, ...] = (
+    TaughtGrasp(1, "040_large_marker", "fingertip pinch across the marker, RP 60/60",
+                (60.0, 60.0), 0.02, offset_x=-PINCH_CENTRE),
+    TaughtGrasp(2, "040_large_marker", "converging pinch, fingers turned in, RP 30/30",
+                (30.0, 30.0), 0.02, offset_x=-0.005),
+    TaughtGrasp(3, "025_mug", "rim pinch, thumb inside the mug, RP 60/60", (60.0, 60.0), 0.02,
+                offset_y=0.046 + PINCH_CENTRE, yaw_deg=-90.0),
+    TaughtGrasp(4, "018_plum", "three-finger enveloping, RP 0/0", (0.0, 0.0), 0.04),
+    TaughtGrasp(5, "065-a_cups", "wall pinch, thumb inside the cup, RP 30/30", (30.0, 30.0),
+                0.03, offset_x=-0.0375),
+    TaughtGrasp(6, "065-a_cups", "enveloping the cup, RP 0/0", (0.0, 0.0), 0.04),
+    TaughtGrasp(7, "073-a_lego_duplo", "parallel pinch on the brick's faces, RP 60/60",
+                (60.0, 60.0), 0.03, offset_y=-PINCH_CENTRE, yaw_deg=90.0),
+    TaughtGrasp(8, "057_racquetball", "enveloping the ball, RP 0/0", (0.0, 0.0), 0.04),
+)  # fmt: skip
+
+
+@dataclass
+class DemonstrationRecord:
+    """What recording one taught grasp gave: the file, and how the grip went."""
+
+    grasp: str
+    object: str
+    path: str | None = None
+    held: bool = False
+    reason: str = ""
+    verdict: dict[int, str] = field(default_factory=dict)
+    rp_locked: dict[int, bool] = field(default_factory=dict)
+    h_c_error_deg: float = float("nan")
+    h_w_error_mm: float = float("nan")
+    cloud_points: int = 0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def record_demonstration(
+    sim: Simulator,
+    arm: Arm,
+    gripper: Gripper,
+    taught: TaughtGrasp,
+    out: str | Path | None = None,
+    *,
+    snapshots: str | Path | None = None,
+    log: Callable[[str], None] = lambda _m: None,
+) -> tuple[Demonstration | None, DemonstrationRecord]:
+    """Execute `taught` in `sim` and record it (saved to `out` if given; PNGs of
+    the grip and the lift into the folder `snapshots` if given)."""
+    t0 = time.perf_counter()
+    rec = DemonstrationRecord(taught.name, taught.object)
+    name = sim.object_names()[0]
+    arm.move_to(np.asarray(CAPTURE_Q))
+    cloud = capture_object_cloud(sim.point_cloud())
+    rec.cloud_points = int(cloud.shape[0])
+    camera_eye = sim.camera_position()
+    gripper.open(timeout=5.0)
+    sim.turn_rp_joints_by_hand(np.radians(taught.rp_deg))
+    h_c_open = gripper.joint_state().h_c
+    arm.set_hand(h_c_open)
+    grasp_pose = taught.palm_pose(sim.object_pose(name), float(sim.object_aabb(name)[1][2]))
+    log(f"{taught.name}: {taught.description}")
+    arm.approach(grasp_pose, PREGRASP_OFFSET)
+    log(
+        f"   palm target {grasp_pose[:3, 3].round(3)}, at {sim.palm_pose()[:3, 3].round(3)}, "
+        f"object {sim.object_centre(name).round(3)} top {sim.object_aabb(name)[1][2]:.3f}"
+    )
+    if snapshots is not None:
+        _side_snapshot(sim, name, Path(snapshots) / f"{taught.name}_before.png")
+    command = grip_command(gripper, taught.effort, taught.travel)
+    rec.verdict = gripper.grasp(command, timeout=6.0)
+    rec.rp_locked = dict(gripper.rp_locked)
+    state = gripper.joint_state()
+    truth = sim.true_joint_angles()
+    rec.h_c_error_deg = float(np.degrees(np.abs(state.h_c - truth).max()))
+    log(f"   h_c est {np.degrees(state.h_c).round(0)}\n   truth   {np.degrees(truth).round(0)}")
+    h_w = arm.model.frame_pose(GRASP_FRAME, arm.q, state.h_c)
+    rec.h_w_error_mm = float(np.linalg.norm(h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
+    demo = Demonstration(
+        cloud=cloud,
+        camera=camera_eye,
+        h_w=_rigid(h_w),
+        h_c=state.h_c,
+        motor=command,
+        object_name=taught.object,
+    )
+    if snapshots is not None:
+        _side_snapshot(sim, name, Path(snapshots) / f"{taught.name}_grip.png")
+    trial = lift_and_hold(sim, arm, gripper, name)
+    if snapshots is not None:
+        sim.snapshot(Path(snapshots) / f"{taught.name}_lifted.png")
+    rec.held, rec.reason = trial.success, trial.reason
+    gripper.open(timeout=5.0)
+    if out is not None:
+        rec.path = str(demo.save(out))
+    rec.seconds = time.perf_counter() - t0
+    log(f"   {rec.reason}; h_c estimate within {rec.h_c_error_deg:.1f} deg, "
+        f"{rec.cloud_points} cloud points")  # fmt: skip
+    return demo, rec
+
+
+def _side_snapshot(sim: Simulator, name: str, path: Path) -> None:
+    """A PNG from beside the object at its height (what the fingers straddle)."""
+    c = sim.object_centre(name)
+    with sim.locked() as world:
+        world.snapshot(path, eye=(float(c[0]) + 0.25, float(c[1]) - 0.25, float(c[2]) + 0.08),
+                       target=(float(c[0]), float(c[1]), float(c[2]) + 0.04))  # fmt: skip
+
+
+def _rigid(t: np.ndarray) -> np.ndarray:
+    """Re-orthonormalise a pose computed in floating point (FK products drift ~1e-12)."""
+    out = np.array(t, dtype=float)
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = u @ vt
+    out[3] = (0, 0, 0, 1)
+    return out
+
+
+def taught_grasps(numbers: Sequence[int] | None = None) -> list[TaughtGrasp]:
+    """The training grasps by number (all if None)."""
+    if numbers is None:
+        return list(TRAINING_GRASPS)
+    by_number = {g.number: g for g in TRAINING_GRASPS}
+    missing = [n for n in numbers if n not in by_number]
+    if missing:
+        raise KeyError(f"no training grasp {missing}; there are 1..{len(TRAINING_GRASPS)}")
+    return [by_number[n] for n in numbers]

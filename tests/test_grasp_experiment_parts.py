@@ -1,0 +1,110 @@
+"""The end-to-end experiment's parts that need no simulator run: cloud capture,
+taught palm poses, the job runner's crash handling, the Table 2 summary."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from rpgrip.host.spec import DEFAULT_SPEC
+from rpgrip.planner.errors import EmptyCloudError
+from rpgrip.planner.execution import (
+    WORKSPACE_BOX,
+    capture_object_cloud,
+    lifted_pose,
+    open_hand,
+    pregrasp_pose,
+)
+from rpgrip.sim.grasp_experiment import format_table, run_jobs, summarise
+from rpgrip.sim.teaching import TIP_CLEARANCE, TRAINING_GRASPS, TaughtGrasp, taught_grasps
+
+
+def test_capture_keeps_only_the_workspace_and_drops_missing_depth():
+    rng = np.random.default_rng(0)
+    obj = rng.uniform([-0.03, -0.03, 0.01], [0.03, 0.03, 0.06], size=(500, 3))
+    table = np.c_[rng.uniform(-0.3, 0.3, (400, 2)), np.zeros(400)]
+    robot = rng.uniform([-0.4, -0.1, 0.4], [-0.2, 0.1, 0.6], size=(300, 3))
+    nan = np.full((50, 3), np.nan)
+    out = capture_object_cloud(np.vstack([obj, table, robot, nan]))
+    assert out.shape == obj.shape
+    assert np.isfinite(out).all()
+    lo, hi = np.asarray(WORKSPACE_BOX[0]), np.asarray(WORKSPACE_BOX[1])
+    assert ((out >= lo) & (out <= hi)).all()
+
+
+def test_capture_of_an_empty_workspace_is_a_typed_error():
+    table = np.c_[np.random.default_rng(1).uniform(-0.3, 0.3, (400, 2)), np.zeros(400)]
+    with pytest.raises(EmptyCloudError, match="no object in view"):
+        capture_object_cloud(table)
+
+
+def test_poses_along_the_palm_normal_and_up():
+    h_w = np.eye(4)
+    h_w[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # palm down
+    h_w[:3, 3] = (0.1, 0.0, 0.2)
+    assert np.allclose(pregrasp_pose(h_w, 0.1)[:3, 3], (0.1, 0.0, 0.3))
+    assert np.allclose(lifted_pose(h_w, 0.12)[:3, 3], (0.1, 0.0, 0.32))
+    h_c = np.arange(14, dtype=float)
+    assert np.array_equal(open_hand(h_c), np.r_[0.0, 1.0, np.zeros(12)])
+
+
+def test_taught_palm_pose_follows_the_object_and_clears_the_table():
+    taught = TaughtGrasp(1, "obj", "test", (60.0, 60.0), 0.02, offset_x=0.01, yaw_deg=90.0)
+    obj = np.eye(4)
+    obj[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    obj[:3, 3] = (0.05, -0.02, 0.03)
+    palm = taught.palm_pose(obj, object_top=0.06)
+    finger = sum(DEFAULT_SPEC.link_lengths)
+    assert np.allclose(palm[:3, 2], (0, 0, -1))  # palm normal down
+    thumb_yaw = np.degrees(np.arctan2(palm[1, 0], palm[0, 0]))
+    assert thumb_yaw == pytest.approx(120.0)  # object yaw 30 + taught yaw 90
+    offset = palm[:2, 3] - obj[:2, 3]
+    assert np.allclose(offset, 0.01 * np.array([np.cos(np.radians(30)), np.sin(np.radians(30))]))
+    assert palm[2, 3] == pytest.approx(0.06 - 0.02 + finger)
+    low = taught.palm_pose(obj, object_top=0.01)  # tips would go into the table
+    assert low[2, 3] == pytest.approx(TIP_CLEARANCE + finger)
+
+
+def test_training_grasps_are_eight_on_six_objects_with_varied_rp():
+    assert [g.number for g in TRAINING_GRASPS] == list(range(1, 9))
+    from rpgrip.sim.objects import object_set
+
+    train = {o.label for o in object_set("train")}
+    assert {g.object for g in TRAINING_GRASPS} == train and len(train) == 6
+    assert len({g.rp_deg for g in TRAINING_GRASPS}) >= 3
+    with pytest.raises(KeyError):
+        taught_grasps([9])
+
+
+def test_a_crashing_job_is_a_recorded_failure_not_a_missing_one():
+    seen = []
+    out = run_jobs("trial", [{"bogus": 1}, {"also": 2}], workers=2, timeout=60,
+                   on_done=lambda i, r: seen.append(i))  # fmt: skip
+    assert sorted(seen) == [0, 1]
+    assert all("crashed" in r and "exit" in r["crashed"] for r in out)
+
+
+def _result(model: str, grasp: int | None, success: bool, reason: str) -> dict:
+    name = None if grasp is None else f"g{grasp + 1}"
+    return {"object": "o", "model_set": model, "grasp_name": name, "success": success,
+            "reason": reason, "seconds": {"plan": 1.0}, "reconfigured": False}  # fmt: skip
+
+
+def test_summary_counts_per_training_grasp_and_reasons():
+    results = [
+        _result("estimated", 0, True, "held"),
+        _result("estimated", 0, False, "slipped"),
+        _result("estimated", None, False, "no feasible grasp"),
+        _result("optimised", 1, True, "held"),
+        _result("optimised", 0, True, "held"),
+        _result("optimised", 1, False, "dropped"),
+    ]
+    s = summarise(results, ["estimated", "optimised"], ["g1", "g2"])
+    assert s["estimated"]["successes"] == 1 and s["estimated"]["trials"] == 3
+    assert s["estimated"]["per_grasp"]["g1"] == {"trials": 2, "successes": 1, "rate": 0.5}
+    assert s["estimated"]["per_grasp"]["g2"]["rate"] is None
+    assert s["estimated"]["failures"] == {"slipped": 1, "no feasible grasp": 1}
+    assert s["optimised"]["rate"] == pytest.approx(2 / 3)
+    table = format_table(s, ["g1", "g2"])
+    assert "estimated" in table and "2/3" in table and "no feasible grasp 1" in table
