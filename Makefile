@@ -19,7 +19,7 @@ NATIVE_TEST  := $(BUILD)/native/test_protocol
 CC      ?= cc
 CFLAGS_NATIVE := -std=c99 -O2 -Wall -Wextra -Werror -pedantic -g
 
-.PHONY: all deps venv firmware native harness test lint demo bench flash clean
+.PHONY: all deps venv firmware native harness test lint demo bench bench-grasp flash clean
 
 all: firmware native harness
 
@@ -72,7 +72,7 @@ test: venv firmware native harness lint
 	$(VENV)/bin/pytest -q
 
 demo: venv firmware harness
-	$(VENV)/bin/rpgrip demo
+	$(VENV)/bin/rpgrip demo --firmware
 
 bench: venv firmware harness
 	@mkdir -p $(BUILD)/bench
@@ -81,6 +81,14 @@ bench: venv firmware harness
 	$(VENV)/bin/rpgrip bench servo --json $(BUILD)/bench/servo.json
 	$(VENV)/bin/rpgrip bench sim --json $(BUILD)/bench/sim.json
 	$(VENV)/bin/rpgrip bench motion --json $(BUILD)/bench/motion.json
+	$(VENV)/bin/rpgrip bench planner --json $(BUILD)/bench/planner.json
+
+# The end-to-end experiment (paper Table 2): 20 test objects x 3 poses x 2 model
+# sets, about an hour on 2 cores.
+bench-grasp: venv firmware harness
+	@mkdir -p $(BUILD)/bench
+	$(VENV)/bin/rpgrip bench grasp --objects test --poses 3 --seed 0 --workers 2 \
+		--json $(BUILD)/bench/grasp.json
 
 flash: firmware
 	avrdude -patmega328p -carduino -P$(PORT) -b$(FLASH_BAUD) -D -Uflash:w:$(FIRMWARE_HEX):i

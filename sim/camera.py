@@ -214,6 +214,12 @@ class DepthCamera:
         v = (np.arange(i.height) + dv - i.cy) / i.fy
         self._rays = np.stack(np.broadcast_arrays(u[None, :], v[:, None], 1.0), axis=-1)
 
+    def draw_extrinsic_error(self, seed: int) -> None:
+        """Redraw the fixed extrinsic (hand-eye) error from `seed`: the camera is one
+        device across scenes whose depth noise has its own seed."""
+        self.error = calibration_error(self.noise, seed)
+        self.calibrated_pose = self.true_pose @ self.error
+
     @property
     def K(self) -> np.ndarray:
         """The camera matrix in the OpenCV convention (pixel (i, j) at coordinates

@@ -34,6 +34,7 @@ def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
         work_dir=Path(args.work_dir),
         snapshots=args.snapshots,
         demos=Path(args.demos) if args.demos else None,
+        sensor_model=args.sensor_model,
     )
 
 
@@ -72,8 +73,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
           f"simulator, then grasp {len(config.objects)} novel objects{board}")  # fmt: skip
     report = run_experiment(config)
     _finish(report, config.work_dir, args.json)
-    ok = all(s["successes"] > 0 for s in report["summary"].values())
-    return 0 if ok else 1
+    # A grasp that does not hold is a result; a trial that crashed is a fault.
+    broken = [t for t in report["trials"] if t["reason"] in ("crashed", "device error")]
+    for t in broken:
+        print(f"FAULT: {t['object']} pose {t['pose']} {t['model_set']}: {t['message']}")
+    return 1 if broken else 0
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -81,7 +85,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     config = ExperimentConfig(objects=[], seed=args.seed, workers=args.workers,
                               firmware=args.firmware, work_dir=Path(args.work_dir),
-                              grasps=tuple(args.grasps))  # fmt: skip
+                              grasps=tuple(args.grasps),
+                              sensor_model=args.sensor_model)  # fmt: skip
     records = record_training(config)
     print(json.dumps(records, indent=2))
     return 0 if all(r.get("path") for r in records) else 1
@@ -99,6 +104,9 @@ def _common(p: argparse.ArgumentParser, work_dir: str, poses: int, snapshots: in
     p.add_argument("--snapshots", type=int, default=snapshots, help="trials that save PNGs")
     p.add_argument("--demos", help="use the demonstrations recorded in this folder "
                    "(grasp<n>.npz, from `rpgrip record`) instead of recording")  # fmt: skip
+    p.add_argument("--sensor-model", default="calibrate",
+                   help="'calibrate' (run the calibration session once), 'nominal', "
+                   "or a sensor-model JSON")  # fmt: skip
     p.add_argument("--json", help="also write the report here")
 
 
@@ -116,6 +124,8 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     rec.add_argument("--workers", type=int, default=2)
     rec.add_argument("--firmware", action="store_true")
     rec.add_argument("--work-dir", default="build/grasp", help="demos go to WORK_DIR/demos")
+    rec.add_argument("--sensor-model", default="calibrate",
+                     help="'calibrate', 'nominal', or a sensor-model JSON")  # fmt: skip
     rec.set_defaults(func=_cmd_record)
 
     bg = bench_sub.add_parser("grasp", help="the end-to-end experiment (paper Table 2)")

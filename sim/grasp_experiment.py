@@ -47,6 +47,7 @@ DEFAULT_WORK_DIR = Path("build/grasp")
 RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfiguration
 TRIAL_TIMEOUT = 420.0  # s wall, per trial process
 RECORD_TIMEOUT = 240.0
+CALIBRATE_TIMEOUT = 900.0
 PUSHED_ON_APPROACH = 0.02  # m: an object moved this much before the grip was hit
 BUS_LATENCY_MS = (
     50.0  # a timeout, not a delay: the emulated bus shares 2 cores with physics and planner
@@ -69,6 +70,14 @@ class TrialSpec:
     firmware: bool = False
     snapshot_dir: str | None = None
     top_k: int = 10
+    device_seed: int = 0
+    sensor_model: str | None = None  # JSON path; None: the nominal model
+
+
+def _sensor_model(path: str | None) -> Any:
+    from rpgrip.host.sensor_model import SensorModel
+
+    return SensorModel.nominal() if path is None else SensorModel.load(path)
 
 
 @dataclass
@@ -122,7 +131,6 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from rpgrip.host.errors import RpgripError
     from rpgrip.host.gripper import Gripper
     from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
-    from rpgrip.host.sensor_model import SensorModel
     from rpgrip.planner.errors import PlannerError
     from rpgrip.planner.execution import (
         CAPTURE_Q,
@@ -148,8 +156,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     with stage("start"):
         model = GraspModel.load(spec.model_path)
         sim = Simulator(
-            SimOptions(scene="grasp", objects=[obj], seed=spec.seed, firmware=spec.firmware)
-        )
+            SimOptions(scene="grasp", objects=[obj], seed=spec.seed,
+                       device_seed=spec.device_seed, firmware=spec.firmware)
+        )  # fmt: skip
         sim.start()
     try:
         ends = sim.endpoints
@@ -158,7 +167,8 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         tag = f"{spec.object_label}_p{spec.pose}_{spec.model_set}"
         with (
             SimArmDriver(ends.arm_endpoint) as driver,
-            Gripper(ends.sensor_port, ends.servo_port, sensor_model=SensorModel.nominal(),
+            Gripper(ends.sensor_port, ends.servo_port,
+                    sensor_model=_sensor_model(spec.sensor_model),
                     bus_latency_ms=BUS_LATENCY_MS) as gripper,
         ):  # fmt: skip
             arm = Arm(driver, obstacles=scene_obstacles(get_scene("grasp").elements))
@@ -229,6 +239,8 @@ class RecordSpec:
     out: str
     firmware: bool = False
     snapshot_dir: str | None = None
+    device_seed: int = 0
+    sensor_model: str | None = None
 
 
 def run_record(spec: RecordSpec) -> dict[str, Any]:
@@ -236,7 +248,6 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
     from rpgrip.host.arm_driver import SimArmDriver
     from rpgrip.host.gripper import Gripper
     from rpgrip.host.motion import Arm
-    from rpgrip.host.sensor_model import SensorModel
     from rpgrip.sim.objects import object_set
     from rpgrip.sim.scenes import get_scene, scene_obstacles
     from rpgrip.sim.simulator import SimOptions, Simulator
@@ -246,12 +257,14 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
     objects = [o for o in object_set("train") if o.label == taught.object]
     if not objects:
         raise KeyError(f"training object {taught.object!r} is not in objects_train.txt")
-    options = SimOptions(scene="train", objects=objects, seed=spec.seed, firmware=spec.firmware)
+    options = SimOptions(scene="train", objects=objects, seed=spec.seed,
+                         device_seed=spec.device_seed, firmware=spec.firmware)  # fmt: skip
     with Simulator(options) as sim:
         ends = sim.endpoints
         with (
             SimArmDriver(ends.arm_endpoint) as driver,
-            Gripper(ends.sensor_port, ends.servo_port, sensor_model=SensorModel.nominal(),
+            Gripper(ends.sensor_port, ends.servo_port,
+                    sensor_model=_sensor_model(spec.sensor_model),
                     bus_latency_ms=BUS_LATENCY_MS) as gripper,
         ):  # fmt: skip
             arm = Arm(driver, obstacles=scene_obstacles(get_scene("train").elements))
@@ -288,14 +301,24 @@ def run_jobs(
     *,
     workers: int,
     timeout: float,
+    attempts: int = 1,
     on_done: Callable[[int, dict[str, Any]], None] = lambda _i, _r: None,
 ) -> list[dict[str, Any]]:
-    """All jobs, `workers` processes at a time, results in input order."""
+    """All jobs, `workers` processes at a time, results in input order. A job that
+    crashes is run again up to `attempts` times in all; the crashes are kept in
+    its result (`earlier_crashes`), so none goes unreported."""
     results: list[dict[str, Any]] = [{} for _ in payloads]
     lock = threading.Lock()
 
     def one(i: int) -> None:
-        r = _run_job(kind, dict(payloads[i]), timeout)
+        crashes: list[str] = []
+        for _ in range(max(1, attempts)):
+            r = _run_job(kind, dict(payloads[i]), timeout)
+            if "crashed" not in r:
+                break
+            crashes.append(str(r["crashed"]))
+        if crashes and "crashed" not in r:
+            r["earlier_crashes"] = crashes
         with lock:
             results[i] = r
             on_done(i, r)
@@ -337,6 +360,9 @@ class ExperimentConfig:
     snapshots: int = 4  # trials (the first ones) that save PNGs
     top_k: int = 10
     demos: Path | None = None  # recorded demonstrations (grasp<n>.npz) to use instead
+    # The gripper's sensor model: "calibrate" (a calibration session in the cell,
+    # cached in work_dir), "nominal" (uncalibrated), or a JSON file's path.
+    sensor_model: str = "calibrate"
 
 
 def record_training(config: ExperimentConfig, log: Callable[[str], None] = print) -> list[dict]:
@@ -345,9 +371,10 @@ def record_training(config: ExperimentConfig, log: Callable[[str], None] = print
     demo_dir.mkdir(parents=True, exist_ok=True)
     snap_dir = config.work_dir / "snapshots" / "demos"
     snap_dir.mkdir(parents=True, exist_ok=True)
+    sensor = sensor_model_path(config, log)
     payloads = [
         asdict(RecordSpec(n, config.seed * 1000 + n, str(demo_dir / f"grasp{n}.npz"),
-                          config.firmware, str(snap_dir)))
+                          config.firmware, str(snap_dir), config.seed, sensor))
         for n in config.grasps
     ]  # fmt: skip
     bar = Progress(len(payloads), "record")
@@ -356,8 +383,31 @@ def record_training(config: ExperimentConfig, log: Callable[[str], None] = print
         what = r.get("crashed") or r.get("reason", "")
         bar.update(f"grasp {config.grasps[i]} ({r.get('object', '?')}): {what}")
 
+    # An operator repeats a demonstration that broke off (a device error): attempts=2.
     return run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
-                    on_done=done)  # fmt: skip
+                    attempts=2, on_done=done)  # fmt: skip
+
+
+def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = print) -> str | None:
+    """The sensor model the cell's gripper uses (None: nominal). "calibrate" runs the
+    calibration session (`rpgrip calibrate-sim`) once per work folder and seed."""
+    if config.sensor_model == "nominal":
+        return None
+    if config.sensor_model != "calibrate":
+        if not Path(config.sensor_model).is_file():
+            raise FileNotFoundError(f"no sensor model {config.sensor_model}")
+        return config.sensor_model
+    out = config.work_dir / f"sensor_model_seed{config.seed}.json"
+    if out.is_file():
+        return str(out)
+    log("calibrating the gripper's sensor model (trackers on the links, eq. 2)")
+    t0 = time.perf_counter()
+    (r,) = run_jobs("calibrate", [{"out": str(out), "seed": config.seed}], workers=1,
+                    timeout=CALIBRATE_TIMEOUT, attempts=2)  # fmt: skip
+    if "crashed" in r:
+        raise RuntimeError(f"the calibration session failed: {r['crashed']}")
+    log(f"  sensor model {out} ({time.perf_counter() - t0:.0f} s)")
+    return str(out)
 
 
 def learn_models(
@@ -393,6 +443,7 @@ def learn_models(
 def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[TrialSpec]:
     snap_dir = config.work_dir / "snapshots" / "trials"
     specs = []
+    sensor = sensor_model_path(config)
     for i, obj in enumerate(config.objects):
         for pose in range(config.poses):
             seed = config.seed * 100_000 + i * 100 + pose
@@ -401,7 +452,8 @@ def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[T
                 specs.append(
                     TrialSpec(obj.to_line(), obj.label, pose, seed, m, model_paths[m],
                               config.firmware,
-                              str(snap_dir) if k < config.snapshots else None, config.top_k)
+                              str(snap_dir) if k < config.snapshots else None, config.top_k,
+                              config.seed, sensor)
                 )  # fmt: skip
     return specs
 
@@ -450,6 +502,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "models": list(config.models),
         "workers": config.workers,
         "firmware": config.firmware,
+        "sensor_model": sensor_model_path(config),
         "demonstrations": list(records),
         "model_files": model_paths,
         "grasp_names": grasp_names,
@@ -579,6 +632,11 @@ def _job_main(argv: Sequence[str]) -> int:
         result = run_trial(TrialSpec(**payload)).to_dict()
     elif kind == "record":
         result = run_record(RecordSpec(**payload))
+    elif kind == "calibrate":
+        from rpgrip.sim.calibration_session import calibrate_sim
+
+        calibrate_sim(payload["out"], seed=int(payload["seed"]))
+        result = {"path": payload["out"]}
     else:
         raise SystemExit(f"unknown job kind {kind!r}")
     write_json_atomic(out, result)

@@ -55,11 +55,17 @@ HOME_Q = (0.0, 0.45, 0.0, -1.65, 0.0, 1.05, 0.0)
 @dataclass(frozen=True)
 class SimOptions:
     """What to simulate. `errors=False` turns every modelled error off (sensor
-    gain/offset/noise, camera depth noise and extrinsic error) for debugging."""
+    gain/offset/noise, camera depth noise and extrinsic error) for debugging.
+
+    `seed` draws the scene (object placement, depth noise); `device_seed` draws
+    the cell's fixed device errors (the gripper's sensor gains and offsets, the
+    camera's extrinsic error), so a series of trials runs one physical cell in
+    many scenes. None: the same as `seed`."""
 
     scene: str = "workcell"
     objects: Sequence[ObjectSpec] | None = None
     seed: int = 0
+    device_seed: int | None = None
     firmware: bool = False
     gui: bool = False
     real_time_factor: float = 1.0
@@ -108,6 +114,11 @@ class Simulator:
         self._stack = contextlib.ExitStack()
         self._endpoints: Endpoints | None = None
 
+    @property
+    def device_seed(self) -> int:
+        o = self.options
+        return o.seed if o.device_seed is None else o.device_seed
+
     # --- life cycle -------------------------------------------------------
     def build(self) -> Simulator:
         """The world, robot and physics, not yet stepping (snapshots need no more)."""
@@ -118,6 +129,8 @@ class Simulator:
         )
         self._stack.callback(world.close)
         self.world = world
+        if world.camera is not None and self.device_seed != o.seed:
+            world.camera.draw_extrinsic_error(self.device_seed)
         p.setTimeStep(TIME_STEP, physicsClientId=world.client)
         self.robot = world.add_robot(write_arm_gripper_urdf(), name="robot")
         for j, q in zip(arm_joint_indices(world.client, self.robot), o.home_q, strict=True):
@@ -146,7 +159,7 @@ class Simulator:
                 for s in o.spec.servos
             ]
             bus = self._stack.enter_context(DynamixelEmulator(servos))
-            errors = SensorErrors(seed=o.seed) if o.errors else SensorErrors.off()
+            errors = SensorErrors(seed=self.device_seed) if o.errors else SensorErrors.off()
             source = JointSensors.for_physics(physics, errors)
             board: Any
             if o.firmware:

@@ -1,0 +1,44 @@
+"""The end-to-end pipeline, short: one demonstration recorded in the simulator,
+its optimised model learned, one trial on a novel object, the report written.
+Everything runs as it does in `rpgrip bench grasp`: worker processes, the
+simulator's device endpoints, the host SDK over ptys, ground-truth judging."""
+
+from __future__ import annotations
+
+import json
+
+from rpgrip.sim.grasp_experiment import ExperimentConfig, format_table, run_experiment
+from rpgrip.sim.objects import parse_object_line
+
+OUTCOMES = {"held", "slipped", "dropped", "collision", "no feasible grasp", "approach failed",
+            "RP not locked", "lift failed", "reconfiguration failed"}  # fmt: skip
+
+
+def test_one_demonstration_one_object_one_trial(tmp_path):
+    obj = parse_object_line("ycb:043_phillips_screwdriver")
+    config = ExperimentConfig(
+        objects=[obj], poses=1, seed=0, models=("optimised",), workers=1,
+        work_dir=tmp_path, grasps=(1,), snapshots=1,
+    )  # fmt: skip
+    report = run_experiment(config, log=lambda _m: None)
+
+    (demo,) = report["demonstrations"]
+    assert demo["held"], demo  # the taught grasp itself lifts and holds its object
+    assert demo["cloud_points"] > 100
+    assert demo["verdict"] == {"0": "stalled", "1": "stalled", "2": "stalled"}
+
+    (trial,) = report["trials"]
+    assert trial["reason"] in OUTCOMES, trial  # the pipeline ran; no crash, no device error
+    assert trial["candidates"] > 0
+    assert trial["seconds"]["plan"] > 0 and trial["seconds"]["total"] > trial["seconds"]["plan"]
+    if trial["reason"] != "no feasible grasp":
+        assert trial["grasp_name"] == "grasp1"
+        assert len(trial["snapshots"]) >= 1
+
+    s = report["summary"]["optimised"]
+    assert s["trials"] == 1 and s["successes"] == int(trial["success"])
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert on_disk["summary"] == report["summary"]
+    assert (tmp_path / "success.png").stat().st_size > 5_000
+    assert (tmp_path / "kinaesthetic" / "kinaesthetic.png").is_file()
+    assert "optimised" in format_table(report["summary"], report["grasp_names"])
