@@ -19,6 +19,7 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     config = ExperimentConfig(
         objects=[obj], poses=1, seed=0, models=("optimised",), workers=1,
         work_dir=tmp_path, grasps=(1,), snapshots=1,
+        sensor_model="nominal",  # the calibration session has its own test
     )  # fmt: skip
     report = run_experiment(config, log=lambda _m: None)
 
