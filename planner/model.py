@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
+from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_JOINTS, N_RP, GripperSpec
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import (
@@ -260,6 +260,18 @@ def _grasp_from(i: int, gm: dict[str, Any], data: dict[str, Any]) -> TrainedGras
 # --- learning and planning -------------------------------------------------------------
 
 
+RP_CONFIG_SIGMA = 1.0 * DEG  # rad: an RP setting is chosen, not a compliance
+
+
+def default_config_sigma() -> FloatArray:
+    """C^g's spread per joint: the flexion joints adapt to the object (5 deg), the RP
+    joints are the grasp's setting, reached by reconfiguration and latched (1 deg):
+    a sampled 10 deg would send the arm to the fixture for nothing."""
+    sigma = np.full(N_JOINTS, DEFAULT_CONFIG_SIGMA)
+    sigma[:N_RP] = RP_CONFIG_SIGMA
+    return sigma
+
+
 def learn_model(
     demos: Sequence[Demonstration],
     *,
@@ -269,7 +281,7 @@ def learn_model(
     names: Sequence[str] | None = None,
     files: Sequence[str] | None = None,
     spec: GripperSpec = DEFAULT_SPEC,
-    config_sigma: float = DEFAULT_CONFIG_SIGMA,
+    config_sigma: float | ArrayLike | None = None,
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     radius: float = DEFAULT_RADIUS,
     skip_no_contact: bool = False,
@@ -295,6 +307,8 @@ def learn_model(
                 f"demonstration of {d.object_name!r} was recorded with gripper {d.gripper!r}, "
                 f"this model is for {spec.name!r}"
             )
+    if config_sigma is None:
+        config_sigma = default_config_sigma()
     hand = HandModel.from_spec(spec)
     grasps, results, sources, skipped = [], [], [], []
     for i, d in enumerate(demos):
@@ -328,7 +342,7 @@ def learn_model(
         plot_kinaesthetic(results, out / "kinaesthetic.png")
     learner = {
         "seed": int(seed),
-        "config_sigma": float(config_sigma),
+        "config_sigma": np.broadcast_to(np.asarray(config_sigma, float), (N_JOINTS,)).tolist(),
         "voxel_size": float(voxel_size),
         "radius": float(radius),
         "delta": DEFAULT_DELTA,

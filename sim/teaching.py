@@ -7,7 +7,9 @@ in a running `Simulator` over the real wire and records the demonstration
 through the real data path:
 
 - the point cloud: the depth camera (with its noise and calibration error),
-  the arm out of view, cropped to the workspace above the table;
+  the arm out of view, cropped to the workspace above the table; the object
+  scanned on a turntable from four sides (`turntable_cloud`), as a training
+  object would be, so the fingers on its far side find their contacts;
 - the wrist pose h_w: the arm's measured joints through the host's Pinocchio
   forward kinematics (not the simulator's ground truth);
 - h_c: the gripper's sensors through the sensor model (with their errors);
@@ -45,9 +47,10 @@ from rpgrip.planner.execution import (
     grip_command,
 )
 from rpgrip.sim.judge import lift_and_hold
-from rpgrip.sim.scenes import TABLE_TOP_Z
+from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
+TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
 TIP_CLEARANCE = 0.006  # m, open fingertips above the table at the lowest (the planner keeps 5 mm)
 
 
@@ -148,6 +151,7 @@ def record_demonstration(
     taught: TaughtGrasp,
     out: str | Path | None = None,
     *,
+    views: int = TURNTABLE_VIEWS,
     snapshots: str | Path | None = None,
     log: Callable[[str], None] = lambda _m: None,
 ) -> tuple[Demonstration | None, DemonstrationRecord]:
@@ -157,7 +161,7 @@ def record_demonstration(
     rec = DemonstrationRecord(taught.name, taught.object)
     name = sim.object_names()[0]
     arm.move_to(np.asarray(CAPTURE_Q))
-    cloud = capture_object_cloud(sim.point_cloud())
+    cloud = turntable_cloud(sim, name, views)
     rec.cloud_points = int(cloud.shape[0])
     camera_eye = sim.camera_position()
     gripper.open(timeout=5.0)
@@ -203,6 +207,34 @@ def record_demonstration(
     log(f"   {rec.reason}; h_c estimate within {rec.h_c_error_deg:.1f} deg, "
         f"{rec.cloud_points} cloud points")  # fmt: skip
     return demo, rec
+
+
+def turntable_cloud(sim: Simulator, name: str, views: int = TURNTABLE_VIEWS) -> np.ndarray:
+    """The training object's cloud from `views` turns of a turntable about its
+    vertical axis (as a lab scans a training object), in the frame of its pose
+    now: each capture is turned back by its known angle. The physics is paused
+    throughout and the object put back exactly where it was. Test objects are
+    only ever seen from the one view (`capture_object_cloud`)."""
+    if views < 1:
+        raise ValueError(f"views must be >= 1, got {views}")
+    parts = []
+    with sim.locked() as world:
+        if world.camera is None:
+            raise RuntimeError(f"scene {world.scene_name!r} has no camera")
+        home = world.pose(name)
+        centre = sim.object_centre(name)
+        try:
+            for k in range(views):
+                turn = np.eye(4)
+                turn[:3, :3] = Rotation.from_euler("z", 2 * np.pi * k / views).as_matrix()
+                turn[:3, 3] = centre - turn[:3, :3] @ centre  # about the vertical through c
+                world.set_pose(name, Pose.from_matrix(turn @ home.matrix))
+                pts = capture_object_cloud(world.camera.point_cloud())
+                back = np.linalg.inv(turn)
+                parts.append(pts @ back[:3, :3].T + back[:3, 3])
+        finally:
+            world.set_pose(name, home)
+    return np.vstack(parts)
 
 
 def _side_snapshot(sim: Simulator, name: str, path: Path) -> None:
