@@ -16,6 +16,7 @@ and each finger closed along a fixed flexion profile until it first comes within
 
 from __future__ import annotations
 
+import inspect
 import os
 import platform
 import time
@@ -29,16 +30,7 @@ from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_FINGERS, N_FLEXION, N_JOINTS, 
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.contact_model import ContactModelError
 from rpgrip.planner.demonstration import Demonstration
-from rpgrip.planner.grasp_optimisation import (
-    DEFAULT_CUTOFF,
-    DEFAULT_KEEP,
-    DEFAULT_QUERY_KERNELS,
-    DEFAULT_SAMPLES,
-    DEFAULT_STAGES,
-    DEFAULT_STEPS,
-    DEFAULT_TOP_K,
-    OptimisationReport,
-)
+from rpgrip.planner.grasp_optimisation import OptimisationReport, generate_grasps
 from rpgrip.planner.hand import HandModel
 from rpgrip.planner.model import learn_model, plan_grasps
 
@@ -51,6 +43,15 @@ _OPEN = np.array([0.0, -30.0, 0.0, 0.0]) * DEG
 _SHUT = np.array([70.0, 50.0, 60.0, 40.0]) * DEG
 
 
+def _jsonable(v: Any) -> Any:
+    """A setting as JSON: tuples as lists, numbers as floats/ints, the rest as text."""
+    if isinstance(v, tuple | list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, bool | int | float | str) or v is None:
+        return v
+    return repr(v)
+
+
 def _pin_one_core() -> dict[str, Any]:
     """Pin this process to one core and ask BLAS/OpenMP for one thread."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -58,8 +59,17 @@ def _pin_one_core() -> dict[str, Any]:
     info: dict[str, Any] = {"threads_env": "OMP/OPENBLAS/MKL_NUM_THREADS=1 (set in-process)"}
     try:
         cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
+        # Every thread, not only this one: BLAS starts its pool when numpy is
+        # imported (before the variables above), and those threads would run on.
+        tids = (
+            [int(t) for t in os.listdir("/proc/self/task")]
+            if os.path.isdir("/proc/self/task")
+            else [0]
+        )
+        for tid in tids:
+            os.sched_setaffinity(tid, {cpu})
         info["pinned_cpu"] = cpu
+        info["pinned_threads"] = len(tids)
     except (AttributeError, OSError) as e:
         info["pinned_cpu"] = None
         info["pin_error"] = str(e)
@@ -158,10 +168,64 @@ def _training(source: str, seed: int, hand: HandModel) -> list[Demonstration]:
     return demos
 
 
-def bench_planner(queries: int = 10, seed: int = 0, source: str = "sim") -> dict[str, Any]:
-    """Median and p90 seconds per planning query (8 grasps, novel objects)."""
+def _pose_error(a: FloatArray, b: FloatArray) -> tuple[float, float]:
+    """Distance (m) and angle (deg) between two poses."""
+    ang = Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(ang))
+
+
+def _recall(model: Any, demos: list[Demonstration], seed: int, settings: dict[str, Any]) -> Any:
+    """Quality on known answers: plan on each demonstration's own cloud (untimed);
+    is the demonstrated grasp ranked first, and how far is its best candidate from
+    the demonstrated wrist pose h_w (the same object: it should come back)."""
+    rows = []
+    for k, d in enumerate(demos):
+        out = plan_grasps(
+            model, d.cloud, camera=d.camera, rng=np.random.default_rng(seed + 500 + k), **settings
+        )
+        mine = [c for c in out if c.grasp == k]
+        dp, ang = _pose_error(mine[0].h_w, d.h_w) if mine else (None, None)
+        rows.append(
+            {
+                "grasp": k,
+                "top_is_demonstrated": out[0].grasp == k,
+                "rank": next((i for i, c in enumerate(out) if c.grasp == k), None),
+                "position_error_m": dp,
+                "angle_error_deg": ang,
+                "best_log_likelihood": out[0].log_likelihood,
+            }
+        )
+    found = [r for r in rows if r["position_error_m"] is not None]
+    return {
+        "what": "plan on each training cloud: the demonstrated grasp's best candidate vs the "
+        "demonstrated h_w (angle errors of ~180 deg can be the object's symmetry)",
+        "top_is_demonstrated": float(np.mean([r["top_is_demonstrated"] for r in rows])),
+        "found_in_top_k": len(found) / max(1, len(rows)),
+        "median_position_error_m": float(np.median([r["position_error_m"] for r in found]))
+        if found
+        else None,
+        "median_angle_error_deg": float(np.median([r["angle_error_deg"] for r in found]))
+        if found
+        else None,
+        "rows": rows,
+    }
+
+
+def bench_planner(
+    queries: int = 10,
+    seed: int = 0,
+    source: str = "sim",
+    *,
+    recall: bool = True,
+    settings: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Median and p90 seconds per planning query (8 grasps, novel objects), and the
+    quality reached: the best objective value per query and, on the training
+    clouds (`recall`), how well the demonstrated grasps come back. `settings` are
+    passed to `generate_grasps` (A/B of optimiser settings) and recorded."""
     if source not in ("sim", "synthetic"):
         raise ValueError(f"source must be 'sim' or 'synthetic', got {source!r}")
+    opts = dict(settings or {})
     pin = _pin_one_core()
     hand = HandModel.from_spec(DEFAULT_SPEC)
     demos = _training(source, seed, hand)
@@ -176,19 +240,25 @@ def bench_planner(queries: int = 10, seed: int = 0, source: str = "sim") -> dict
         else:
             cloud, cam, name = synthetic_cloud(seed + 1000 + i)
         rep = OptimisationReport()
-        t0 = time.perf_counter()
-        out = plan_grasps(model, cloud, camera=cam, rng=np.random.default_rng(seed + i), report=rep)
-        dt = time.perf_counter() - t0
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = plan_grasps(
+            model, cloud, camera=cam, rng=np.random.default_rng(seed + i), report=rep, **opts
+        )
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         rows.append(
             {
                 "object": name,
                 "cloud_points": len(cloud),
                 "seconds": dt,
+                "cpu_seconds": cpu,
                 "features_s": rep.features_seconds,
                 "query_densities_s": rep.query_seconds,
                 "annealing_s": float(sum(rep.seconds)),
                 "candidates": len(out),
                 "best_log_likelihood": out[0].log_likelihood,
+                "best_log_contact": out[0].log_contact,
+                "best_log_collision": out[0].log_collision,
+                "stage_best": list(rep.best),
                 "best_grasp": out[0].name,
             }
         )
@@ -197,12 +267,27 @@ def bench_planner(queries: int = 10, seed: int = 0, source: str = "sim") -> dict
         k: float(np.median([r[k] for r in rows]))
         for k in ("features_s", "query_densities_s", "annealing_s")
     }
+    best = np.array([r["best_log_likelihood"] for r in rows])
+    used = {
+        k: p.default
+        for k, p in inspect.signature(generate_grasps).parameters.items()
+        if p.default is not inspect.Parameter.empty and k not in ("feasible", "report")
+    }
+    used.update(opts)
     return {
         "benchmark": "planner",
         "what": "seconds per planning query: single-view cloud of a novel object -> ranked grasps",
         "median_s": float(np.median(secs)),
         "p90_s": float(np.percentile(secs, 90)),
+        "median_cpu_s": float(np.median([r["cpu_seconds"] for r in rows])),
         "stage_median_s": stage,
+        "quality": {
+            "what": "eq. 6 objective (log) of the top grasp per query: higher is better; "
+            "the recall block plans on the demonstrations' own clouds",
+            "best_log_likelihood_median": float(np.median(best)),
+            "best_log_likelihood_mean": float(np.mean(best)),
+            "recall": _recall(model, demos, seed, opts) if recall else None,
+        },
         "queries": rows,
         "settings": {
             "source": source,
@@ -217,13 +302,7 @@ def bench_planner(queries: int = 10, seed: int = 0, source: str = "sim") -> dict
             "training_objects": [d.object_name for d in demos],
             "contact_models": sum(len(g.contacts.models) for g in model.grasps),
             "seed": seed,
-            "n_samples": DEFAULT_SAMPLES,
-            "stages": DEFAULT_STAGES,
-            "steps": DEFAULT_STEPS,
-            "keep": DEFAULT_KEEP,
-            "query_kernels": DEFAULT_QUERY_KERNELS,
-            "cutoff": DEFAULT_CUTOFF,
-            "top_k": DEFAULT_TOP_K,
+            "optimiser": {k: _jsonable(v) for k, v in used.items()},
             "collision": "soft collision model, grid nearest-point lookup",
         },
         "machine": {

@@ -32,6 +32,10 @@ DEFAULT_BETA = 100.0  # 1/m
 DEFAULT_GAMMA = 1.0
 DEFAULT_MAX_DISTANCE = 0.02  # m
 DEFAULT_GRID_CELL = 0.003  # m, cell of the nearest-point grid of `depths_fast`
+_BLOCK_POINTS = 32768  # hand points per block in `link_penalties_fast`
+
+
+_LinkPoints = tuple[int, FloatArray, FloatArray, float]  # link, points, centre, radius
 
 
 class CollisionModelError(PlannerError):
@@ -70,6 +74,10 @@ class SoftCollisionModel:
         self.grid_cell = DEFAULT_GRID_CELL
         self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None
         self._coarse_cache: tuple[FloatArray, float, FloatArray] | None = None
+        self._table_cache: tuple[FloatArray, float, NDArray[np.intp], FloatArray] | None = None
+        self._links_cache: (
+            tuple[HandModel, list[tuple[int, FloatArray, FloatArray, float]]] | None
+        ) = None
 
     @classmethod
     def from_features(cls, features: SurfaceFeatures, **kwargs: float) -> SoftCollisionModel:
@@ -103,27 +111,43 @@ class SoftCollisionModel:
             self._grid_cache = (lo, h, nn)
         return self._grid_cache
 
+    def _table(self) -> tuple[FloatArray, float, NDArray[np.intp], FloatArray]:
+        """The grid of `_grid` as one flat table: per cell its nearest cloud point and
+        normal (6,), one empty layer around the grid and a last row "no point" (far
+        away, so its distance test fails). Why: one gather per hand point instead of
+        a cell check, an index lookup and two gathers."""
+        if self._table_cache is None:
+            lo, h, nn = self._grid()
+            padded = np.full(np.asarray(nn.shape) + 2, -1, dtype=np.intp)
+            padded[1:-1, 1:-1, 1:-1] = nn
+            rows = np.full((self.points.shape[0] + 1, 6), 0.0)
+            rows[:-1, :3], rows[:-1, 3:] = self.points, self.normals
+            rows[-1, :3] = 1e6  # "no point": never within max_distance
+            flat = padded.reshape(-1)
+            table = rows[np.where(flat >= 0, flat, self.points.shape[0])]
+            shape = np.asarray(padded.shape, dtype=np.intp)
+            strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.intp)
+            self._table_cache = (lo - h, h, np.stack([shape - 1, strides]), table)
+        return self._table_cache
+
     def depths_fast(self, x: ArrayLike) -> FloatArray:
         """`depths`, with the nearest cloud point looked up in a grid (cell
         `grid_cell`) instead of a KD-tree: c is then the nearest point of the
         cell's centre, at most a cell diagonal from the true nearest; the depth is
         still measured from x to c's tangent plane (on a smooth surface the two
         planes differ by ~ d^2 * curvature / 2, a few hundredths of a mm)."""
-        lo, h, nn = self._grid()
+        lo, h, idx, table = self._table()
         xa = np.asarray(x, dtype=np.float64)
         flat = xa.reshape(-1, 3)
-        cell = np.floor((flat - lo) / h).astype(np.intp)
-        inside = ((cell >= 0) & (cell < np.asarray(nn.shape))).all(axis=1)
-        out = np.zeros(flat.shape[0])
-        rows = np.flatnonzero(inside)
-        c = cell[rows]
-        j = nn[c[:, 0], c[:, 1], c[:, 2]]
-        hit = j >= 0
-        rows, j = rows[hit], j[hit]
-        d = flat[rows] - self.points[j]
+        f = (flat - lo) * (1.0 / h)
+        np.clip(f, 0.0, idx[0].astype(np.float64), out=f)  # outside: the empty layer
+        np.floor(f, out=f)
+        # np.take, not fancy indexing: ~6x faster for row gathers of a large table.
+        t = np.take(table, (f @ idx[1].astype(np.float64)).astype(np.intp), axis=0)
+        d = flat - t[:, :3]
         near = np.einsum("ij,ij->i", d, d) <= self.max_distance**2
-        rows, j, d = rows[near], j[near], d[near]
-        out[rows] = np.maximum(0.0, -np.einsum("ij,ij->i", d, self.normals[j]))
+        depth = -np.einsum("ij,ij->i", d, t[:, 3:])
+        out = np.where(near, np.maximum(depth, 0.0), 0.0)
         return out.reshape(xa.shape[:-1])
 
     def point_penalties(self, x: ArrayLike) -> FloatArray:
@@ -158,6 +182,20 @@ class SoftCollisionModel:
             self._coarse_cache = (lo, h, (dist - 0.5 * h * np.sqrt(3.0)).reshape(*shape))
         return self._coarse_cache
 
+    def _link_points(self, hand: HandModel) -> list[_LinkPoints]:
+        """Per link with surface points: (index, points (P,3), box centre, bounding
+        radius about the centre), for the last hand used (not recomputed per step)."""
+        if self._links_cache is None or self._links_cache[0] is not hand:
+            rows = []
+            for li in range(hand.n_links):
+                pts = np.ascontiguousarray(hand.points[hand.point_link == li])
+                if pts.size:
+                    c = hand.centres[li]
+                    rad = float(np.linalg.norm(np.abs(pts - c), axis=1).max())
+                    rows.append((li, pts, c, rad))
+            self._links_cache = (hand, rows)
+        return self._links_cache[1]
+
     def link_penalties_fast(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:
         """`link_penalties` with `depths_fast`: only links whose bounding sphere
         comes within max_distance of the cloud are evaluated (the others have no
@@ -169,24 +207,24 @@ class SoftCollisionModel:
         flat = t.reshape(-1, nl, 4, 4)
         out = np.zeros(flat.shape[:2])
         lo, h, lb = self._coarse()
-        for li in range(nl):
-            pts = hand.points[hand.point_link == li]
-            if not pts.size:
-                continue
-            c = hand.centres[li]
-            rad = float(np.linalg.norm(np.abs(pts - c), axis=1).max())
+        shape = np.asarray(lb.shape)
+        for li, pts, c, rad in self._link_points(hand):
             tl = flat[:, li]
             cw = np.einsum("bij,j->bi", tl[:, :3, :3], c) + tl[:, :3, 3]
             cell = np.floor((cw - lo) / h).astype(np.intp)
-            ok = ((cell >= 0) & (cell < np.asarray(lb.shape))).all(axis=1)
-            rows = np.flatnonzero(ok)
+            rows = np.flatnonzero(((cell >= 0) & (cell < shape)).all(axis=1))
             cc = cell[rows]
             rows = rows[lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance]
             if not rows.size:
                 continue
-            sel = tl[rows]
-            x = np.matmul(sel[:, :3, :3], pts.T).transpose(0, 2, 1) + sel[:, None, :3, 3]
-            out[rows, li] = np.expm1(self.beta * self.depths_fast(x)).sum(axis=1)
+            # In blocks of ~32k points: the temporaries stay in cache (2x faster
+            # than one pass over all samples' points).
+            step = max(1, _BLOCK_POINTS // pts.shape[0])
+            for s in range(0, rows.size, step):
+                sel = tl[rows[s : s + step]]
+                # (rows, P, 3), contiguous: x = R p + t for every point p of the link.
+                x = np.matmul(pts[None], np.swapaxes(sel[:, :3, :3], 1, 2)) + sel[:, None, :3, 3]
+                out[rows[s : s + step], li] = np.expm1(self.beta * self.depths_fast(x)).sum(axis=1)
         return out.reshape(t.shape[:-2])
 
     def log_likelihood(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:

@@ -18,6 +18,7 @@ with a segmented logsumexp.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
 
@@ -172,8 +173,8 @@ class ObjectDensity:
         self._log_c4 = vmf4_log_normaliser(self.kappa)
         with np.errstate(divide="ignore"):
             self._log_w = np.log(w)
-        self._tree = cKDTree(self.p)
-        self._pose_tree: cKDTree | None = None
+        self._position_tree: cKDTree | None = None  # built on first use (`_tree`)
+        self._pose_tree: PoseDensityStack | None = None
 
     @classmethod
     def from_features(
@@ -223,6 +224,14 @@ class ObjectDensity:
 
     def __len__(self) -> int:
         return int(self.p.shape[0])
+
+    @property
+    def _tree(self) -> cKDTree:
+        """KD-tree of the kernel positions, built when first needed: the optimiser's
+        query densities never use it (50 builds a query saved)."""
+        if self._position_tree is None:
+            self._position_tree = cKDTree(self.p)
+        return self._position_tree
 
     def log_kernels(self, p: ArrayLike, q: ArrayLike, r: ArrayLike, index: ArrayLike) -> FloatArray:
         """log(w_j K(x_i | x_j)) for pairs: query rows i of p, q, r (M,...) with kernel
@@ -301,43 +310,13 @@ class ObjectDensity:
         (kappa |q - q_j|^2 = 2 kappa (1 - q.q_j)), so each dropped kernel is below
         exp(-cutoff^2 / 2) of its peak, as in `log_density`, but the cut is on
         position and orientation together: far fewer pairs than a position ball.
-        One 7-D KD-tree over the kernels and their antipodes (q, -q: the same
-        orientation)."""
-        if not cutoff > 0:
-            raise DensityError(f"cutoff must be positive, got {cutoff}")
+        See `PoseDensityStack` (a stack of this one density)."""
         if self._pose_tree is None:
-            sk = np.sqrt(self.kappa)
-            a = np.hstack([self.p / self.sigma_p, sk * self.q])
-            b = np.hstack([self.p / self.sigma_p, -sk * self.q])
-            self._pose_tree = cKDTree(np.vstack([a, b]))
-        m = p.shape[0]
-        out = np.full(m, -np.inf)
-        if m == 0:
-            return out
-        x = np.hstack([p / self.sigma_p, np.sqrt(self.kappa) * q])
-        lists = self._pose_tree.query_ball_point(x, cutoff, workers=_workers())
-        counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
-        total = int(counts.sum())
-        if total == 0:
-            return out
-        n = len(self)
-        j = np.fromiter(chain.from_iterable(lists), dtype=np.intp, count=total) % n
-        i = np.repeat(np.arange(m), counts)
-        dp = p[i] - self.p[j]
-        t = np.abs(np.einsum("ij,ij->i", q[i], self.q[j]))
-        lk = (
-            self._log_w[j]
-            - 0.5 * np.einsum("ij,ij->i", dp, dp) / self.sigma_p**2
-            + _log_theta_from_dot(t, self.kappa, self._log_c4)
+            self._pose_tree = PoseDensityStack([self])
+        p_ = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+        return self._pose_tree.log_density(
+            p_, q, np.zeros(p_.shape[0], dtype=np.intp), cutoff=cutoff
         )
-        has = counts > 0
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
-        mx = np.maximum.reduceat(lk, starts)
-        mx_safe = np.where(np.isfinite(mx), mx, 0.0)
-        sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
-        with np.errstate(divide="ignore"):
-            out[has] = mx_safe + np.log(sums) - 1.5 * np.log(2.0 * np.pi * self.sigma_p**2)
-        return out
 
     def log_density_features(
         self, features: SurfaceFeatures, *, cutoff: float | None = DEFAULT_CUTOFF
@@ -355,6 +334,155 @@ class ObjectDensity:
         q[q[:, 3] < 0] *= -1.0
         r = self.r[j] + rng.normal(scale=self.sigma_r, size=(n, 2))
         return DensitySamples(p=p, q=q, r=r, index=np.asarray(j, dtype=np.intp))
+
+
+DEFAULT_NEAREST = 32  # kernels per query in the k-nearest pass of `PoseDensityStack`
+
+
+class PoseDensityStack:
+    """The pose densities (`ObjectDensity.log_pose_density`) of several densities,
+    evaluated together: pose i on density which[i]. Per density one 7-D KD-tree
+    over (p / sigma_p, sqrt(kappa) q), each kernel twice (q and -q: the same
+    orientation), built with sliding-midpoint splits (`balanced_tree=False`:
+    1.5x faster queries here). Exact: the k nearest kernels (arrays, no Python
+    lists) give the kernel exponents directly (-0.5 * distance^2, the joint
+    metric); a pose whose k-th nearest kernel is still inside the cutoff is redone
+    with a ball query (every kernel within the cutoff), as before. Poses in a
+    position cell with no kernel near are -inf without a tree query."""
+
+    def __init__(self, densities: Sequence[ObjectDensity], *, nearest: int = DEFAULT_NEAREST):
+        if not densities:
+            raise DensityError("a density stack needs at least one density")
+        if nearest < 1:
+            raise DensityError(f"nearest must be >= 1, got {nearest}")
+        self.nearest = int(nearest)
+        self.densities = list(densities)
+        self.sizes = np.array([len(d) for d in densities], dtype=np.intp)
+        self.ids = np.repeat(np.arange(len(densities)), self.sizes)
+        self.inv_sigma = np.array([1.0 / d.sigma_p for d in densities])
+        self.sqrt_kappa = np.sqrt(np.array([d.kappa for d in densities]))
+        self.kappa = np.array([d.kappa for d in densities])
+        self._trees: list[cKDTree] = []
+        self._peaks: list[FloatArray] = []
+        for d in densities:
+            a = np.hstack([d.p / d.sigma_p, np.sqrt(d.kappa) * d.q])
+            self._trees.append(
+                cKDTree(np.vstack([a, a * [1, 1, 1, -1, -1, -1, -1]]), balanced_tree=False)
+            )
+            # log w_j N3 Theta at the kernel's own peak: log Theta(t=1) = log_c4 +
+            # kappa - log 2 (+ log1p(exp(-2 kappa)), below 1e-17 for the kappa the
+            # fast pass accepts); a last -inf entry for "no kernel".
+            peak = d._log_w + d._log_c4 + d.kappa - np.log(2.0)
+            peak -= 1.5 * np.log(2.0 * np.pi * d.sigma_p**2)
+            self._peaks.append(np.concatenate([peak, peak, [-np.inf]]))
+        self._cells: dict[float, tuple[FloatArray, NDArray[np.bool_]]] = {}
+
+    def _occupied(self, cutoff: float) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Per density, a grid of cells `cutoff` wide over the kernel positions (in
+        sigma_p units), true where a kernel lies in the cell or a neighbour: a pose
+        in a false cell has no kernel within the cutoff (the joint metric bounds the
+        position distance), so it is -inf without a tree query (a fifth of them)."""
+        if cutoff not in self._cells:
+            x = np.vstack([t.data[:n, :3] for t, n in zip(self._trees, self.sizes, strict=True)])
+            lo = x.min(axis=0) - 2.5 * cutoff  # kernels from cell 2: an empty rim
+            c = np.floor((x - lo) / cutoff).astype(np.intp)
+            shape = (len(self), *(c.max(axis=0) + 3))
+            occ = np.zeros(shape, dtype=bool)
+            occ[self.ids, c[:, 0], c[:, 1], c[:, 2]] = True
+            grown = np.zeros_like(occ)
+            for a in (-1, 0, 1):
+                for b in (-1, 0, 1):
+                    for d in (-1, 0, 1):
+                        grown[:, 1:-1, 1:-1, 1:-1] |= occ[
+                            :,
+                            1 + a : shape[1] - 1 + a,
+                            1 + b : shape[2] - 1 + b,
+                            1 + d : shape[3] - 1 + d,
+                        ]
+            self._cells[cutoff] = (lo, grown)
+        return self._cells[cutoff]
+
+    def __len__(self) -> int:
+        return len(self.densities)
+
+    def log_density(
+        self,
+        p: ArrayLike,
+        q: ArrayLike,
+        which: ArrayLike,
+        *,
+        cutoff: float = DEFAULT_CUTOFF,
+    ) -> FloatArray:
+        """log pose density of density which[i] at pose (p[i] (3,), q[i] (4,) unit)
+        -> (M,), -inf where no kernel is within `cutoff` (joint metric)."""
+        if not cutoff > 0:
+            raise DensityError(f"cutoff must be positive, got {cutoff}")
+        p_ = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+        q_ = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+        w = np.asarray(which, dtype=np.intp).reshape(-1)
+        m = p_.shape[0]
+        out = np.full(m, -np.inf)
+        if m == 0:
+            return out
+        if q_.shape[0] != m or w.shape[0] != m:
+            raise DensityError("p, q and which must have the same length")
+        if (w < 0).any() or (w >= len(self)).any():
+            raise DensityError(f"density indices must be in [0, {len(self)})")
+        x = np.empty((m, 7))
+        x[:, :3] = p_ * self.inv_sigma[w, None]
+        x[:, 3:7] = q_ * self.sqrt_kappa[w, None]
+        lo, occ = self._occupied(cutoff)
+        c = np.floor((x[:, :3] - lo) / cutoff).astype(np.intp)
+        np.clip(c, 0, np.asarray(occ.shape[1:]) - 1, out=c)  # the grid's rim is empty
+        cand = np.flatnonzero(occ[w, c[:, 0], c[:, 1], c[:, 2]])
+        cand = cand[np.argsort(w[cand], kind="stable")]
+        bounds = np.searchsorted(w[cand], np.arange(len(self) + 1))
+        for i in np.flatnonzero(np.diff(bounds)):
+            rows = cand[bounds[i] : bounds[i + 1]]
+            tree, n2 = self._trees[i], 2 * int(self.sizes[i])
+            # The fast pass drops log1p(exp(-2 kappa t)), t >= 1 - cutoff^2 / (2 kappa).
+            if 2.0 * self.kappa[i] - cutoff**2 > 40.0:
+                k = min(self.nearest, n2)
+                d, idx = tree.query(x[rows], k=k, distance_upper_bound=cutoff, workers=_workers())
+                d = np.asarray(d).reshape(rows.size, k)
+                idx = np.minimum(np.asarray(idx).reshape(rows.size, k), n2)
+                out[rows] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
+                redo = rows[np.isfinite(d[:, -1])] if k < n2 else rows[:0]
+            else:
+                redo = rows
+            if redo.size:
+                out[redo] = self._ball(int(i), x[redo], p_[redo], q_[redo], cutoff)
+        return out
+
+    def _ball(
+        self, i: int, x: FloatArray, p: FloatArray, q: FloatArray, cutoff: float
+    ) -> FloatArray:
+        """Every kernel of density i within the cutoff, each pair evaluated in full."""
+        m = x.shape[0]
+        out = np.full(m, -np.inf)
+        lists = self._trees[i].query_ball_point(x, cutoff, workers=_workers())
+        counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
+        total = int(counts.sum())
+        if total == 0:
+            return out
+        dens = self.densities[i]
+        j = np.fromiter(chain.from_iterable(lists), dtype=np.intp, count=total) % len(dens)
+        r = np.repeat(np.arange(m), counts)
+        dp = p[r] - dens.p[j]
+        t = np.abs(np.einsum("ij,ij->i", q[r], dens.q[j]))
+        lk = (
+            dens._log_w[j]
+            - 0.5 * np.einsum("ij,ij->i", dp, dp) / dens.sigma_p**2
+            + _log_theta_from_dot(t, dens.kappa, dens._log_c4)
+        )
+        has = counts > 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
+        mx = np.maximum.reduceat(lk, starts)
+        mx_safe = np.where(np.isfinite(mx), mx, 0.0)
+        sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
+        with np.errstate(divide="ignore"):
+            out[has] = mx_safe + np.log(sums) - 1.5 * np.log(2.0 * np.pi * dens.sigma_p**2)
+        return out
 
 
 def _workers() -> int:

@@ -157,7 +157,8 @@ def voxel_downsample(points: FloatArray, voxel_size: float) -> FloatArray:
     """Voxel-grid downsampling through open3d (centroid per occupied voxel)."""
     if voxel_size <= 0:
         return points
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    # A copy: open3d refuses read-only arrays (np.load(mmap_mode="r"), frozen caches).
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(points, dtype=np.float64)))
     return np.asarray(pcd.voxel_down_sample(float(voxel_size)).points, dtype=np.float64)
 
 

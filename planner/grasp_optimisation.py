@@ -44,10 +44,18 @@ from rpgrip.host.spec import joint_limits as spec_joint_limits
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import GraspContactModels, learn_contact_models
+from rpgrip.planner.density import PoseDensityStack
 from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.features import SurfaceFeatures
 from rpgrip.planner.hand import HandModel
-from rpgrip.planner.query import QueryDensity, QueryError, poses_to_pq, query_density
+from rpgrip.planner.query import (
+    QueryDensity,
+    QueryError,
+    poses_to_pq,
+    pq_to_poses,
+    query_density,
+    rotation_quaternions,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -63,6 +71,8 @@ DEFAULT_STEPS = 20  # annealing steps per stage
 DEFAULT_KEEP = 0.1  # top fraction kept per stage (Golem: top 10 %)
 DEFAULT_TOP_K = 10
 DEFAULT_COLLISION_SPACING = 0.015  # m, hand surface points for the collision term
+DEFAULT_HALVE_EVERY: int | None = 5  # successive halving in a stage (generate_grasps): 2x fewer
+# stage-1 evaluations; best objective on the bench queries 27.0 vs 26.9 without
 FLOOR_MARGIN = 30.0  # nats below the lowest sampled kernel peak: floor of a link term
 
 
@@ -176,13 +186,15 @@ class OptimisationReport:
     steps: list[int] = field(default_factory=list)
     best: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
+    stage_evaluations: list[int] = field(default_factory=list)
     seed_best: float = -np.inf
     query_seconds: float = 0.0
     features_seconds: float = 0.0  # set by `model.plan_grasps`
 
     @property
     def evaluations(self) -> int:
-        return int(sum(n * s for n, s in zip(self.samples, self.steps, strict=True)))
+        """Objective evaluations of the annealing (successive halving included)."""
+        return int(sum(self.stage_evaluations))
 
 
 @dataclass
@@ -192,12 +204,15 @@ class _Query:
     density: QueryDensity
     floor: float
     cutoff: float
+    stack: PoseDensityStack  # of all query densities; this one is `index` in it
+    index: int
 
     def log_q(self, poses: FloatArray) -> FloatArray:
         """log Q_i at poses (M,4,4), kernels within `cutoff` in the joint position and
         orientation metric only (`ObjectDensity.log_pose_density`; -inf if none)."""
         p, q = poses_to_pq(poses)
-        return self.density.density.log_pose_density(p, q, cutoff=self.cutoff)
+        which = np.full(p.shape[0], self.index, dtype=np.intp)
+        return self.stack.log_density(p, q, which, cutoff=self.cutoff)
 
 
 def _inverse(t: FloatArray) -> FloatArray:
@@ -210,7 +225,11 @@ def _inverse(t: FloatArray) -> FloatArray:
 
 
 class _Objective:
-    """Batched J(h_w, h_c) for the samples of all grasps."""
+    """Batched J(h_w, h_c) for the samples of all grasps.
+
+    All query densities sit in one `PoseDensityStack`: the contact term of a step
+    is one KD-tree query over every (sample, link with a query density) pair, not
+    one per grasp and link (~50 small queries, a third of a query's time)."""
 
     def __init__(
         self,
@@ -222,26 +241,68 @@ class _Objective:
     ) -> None:
         self.grasps, self.queries, self.hand = grasps, queries, hand
         self.collision, self.collision_hand = collision, collision_hand
+        flat = [qu for qs in queries for qu in qs]
+        self.stack = flat[0].stack if flat else None
+        self.cutoff = flat[0].cutoff if flat else DEFAULT_CUTOFF
+        width = max(1, max(len(qs) for qs in queries))
+        shape = (len(queries), width)
+        self.q_link = np.zeros(shape, dtype=np.intp)
+        self.q_id = np.zeros(shape, dtype=np.intp)
+        self.q_floor = np.full(shape, -np.inf)
+        self.q_valid = np.zeros(shape, dtype=bool)
+        for gi, qs in enumerate(queries):
+            for c, qu in enumerate(qs):
+                self.q_link[gi, c], self.q_id[gi, c] = qu.link, qu.index
+                self.q_floor[gi, c], self.q_valid[gi, c] = qu.floor, True
+
+    def contact(self, g: NDArray[np.intp], links: FloatArray) -> FloatArray:
+        """sum_i max(log Q_i, floor_i) per sample (M,): links (M, L, 4, 4)."""
+        m = g.shape[0]
+        s, c = np.nonzero(self.q_valid[g])
+        if self.stack is None or not s.size:
+            return np.zeros(m)
+        gs = g[s]
+        poses = links[s, self.q_link[gs, c]]  # (P, 4, 4)
+        ll = self.stack.log_density(
+            poses[:, :3, 3],
+            rotation_quaternions(poses[:, :3, :3]),
+            self.q_id[gs, c],
+            cutoff=self.cutoff,
+        )
+        ll = np.maximum(ll, self.q_floor[gs, c])
+        return np.asarray(np.bincount(s, weights=ll, minlength=m))
 
     def terms(
-        self, g: NDArray[np.intp], h_w: FloatArray, h_c: FloatArray
+        self,
+        g: NDArray[np.intp],
+        h_w: FloatArray,
+        h_c: FloatArray,
+        *,
+        reject_below: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(total, contact, config, collision) per sample (M,)."""
+        """(total, contact, config, collision) per sample (M,). With `reject_below`
+        (M,), samples whose contact + config is already below it (the collision
+        term is <= 0) get collision -inf instead of being evaluated: the
+        optimiser would reject them anyway (half of the objective's time)."""
         m = g.shape[0]
-        contact = np.zeros(m)
         config = np.zeros(m)
         links = self.hand.world_link_poses(h_w, h_c)  # (M, L, 4, 4)
         for gi in np.unique(g):
             sel = np.flatnonzero(g == gi)
             config[sel] = self.grasps[gi].config.log_likelihood(h_c[sel])
-            for qu in self.queries[gi]:
-                ll = qu.log_q(links[sel, qu.link])
-                contact[sel] += np.maximum(ll, qu.floor)
+        contact = self.contact(g, links)
+        coll = np.zeros(m)
         if self.collision is not None:
-            pen = self.collision.link_penalties_fast(self.collision_hand, links)
-            coll = -self.collision.gamma * pen.sum(axis=-1)
-        else:
-            coll = np.zeros(m)
+            rows = np.arange(m)
+            if reject_below is not None:
+                part = contact + config
+                # A margin for rounding: skip only clear rejections.
+                skip = part < reject_below - 1e-9 * (1.0 + np.abs(reject_below))
+                coll[skip] = -np.inf
+                rows = np.flatnonzero(~skip)
+            if rows.size:
+                pen = self.collision.link_penalties_fast(self.collision_hand, links[rows])
+                coll[rows] = -self.collision.gamma * pen.sum(axis=-1)
         return contact + config + coll, contact, config, coll
 
     def link_terms(self, gi: int, h_w: FloatArray, h_c: FloatArray) -> dict[str, float]:
@@ -277,16 +338,22 @@ def generate_grasps(
     feasible: Callable[[FloatArray], bool] | None = None,
     collision_spacing: float = DEFAULT_COLLISION_SPACING,
     report: OptimisationReport | None = None,
+    halve_every: int | None = DEFAULT_HALVE_EVERY,
 ) -> list[GraspCandidate]:
     """Ranked grasps (best first, at most top_k) for a test object's features.
 
     collision: True builds the soft collision model (eq. 7) from the features,
     a SoftCollisionModel uses that one, False/None leaves the term out.
     feasible(h_w) -> bool filters the ranked candidates (arm reach, scene);
-    `report` (if given) is filled with per-stage figures.
+    `report` (if given) is filled with per-stage figures. halve_every: in every
+    stage but the last, after each `halve_every` steps only the better half (by
+    the best state reached) goes on, never fewer than the stage keeps at its end
+    (successive halving: hopeless samples stop costing steps); None: off.
     """
     if not grasps:
         raise GraspOptimisationError("no trained grasps given")
+    if halve_every is not None and halve_every < 1:
+        raise GraspOptimisationError(f"halve_every must be >= 1 or None, got {halve_every}")
     if n_samples < 1 or stages < 1 or steps < 0 or top_k < 1 or not 0 < keep <= 1:
         raise GraspOptimisationError(
             f"bad optimiser settings: n_samples={n_samples}, stages={stages}, steps={steps}, "
@@ -294,24 +361,40 @@ def generate_grasps(
         )
     rep = report if report is not None else OptimisationReport()
     t0 = time.perf_counter()
-    queries: list[list[_Query]] = []
+    built: list[list[tuple[int, str, QueryDensity]]] = []
     for tg in grasps:
-        qs = []
+        qds = []
         for cm in tg.contacts.models:
             try:
-                qd = query_density(cm, features, rng, n=query_kernels)
+                qds.append((cm.link, cm.name, query_density(cm, features, rng, n=query_kernels)))
             except QueryError:
                 continue
-            peak = qd.density.log_pose_density(
-                qd.density.p[:200], qd.density.q[:200], cutoff=cutoff
-            )
-            qs.append(_Query(cm.link, cm.name, qd, float(np.min(peak)) - FLOOR_MARGIN, cutoff))
-        queries.append(qs)
-    usable = np.array([bool(q) for q in queries])
-    if not usable.any():
+        built.append(qds)
+    flat = [qd for qds in built for _, _, qd in qds]
+    if not flat:
         raise NoFeasibleGraspError(
             "no trained grasp has a link whose contact model matches the object's curvatures"
         )
+    stack = PoseDensityStack([qd.density for qd in flat])
+    # Floors: the lowest log Q_i at its first 200 kernels (all densities in one query).
+    head = [np.arange(min(200, len(qd))) for qd in flat]
+    which = np.concatenate([np.full(h.size, i, dtype=np.intp) for i, h in enumerate(head)])
+    peak = stack.log_density(
+        np.vstack([qd.density.p[h] for qd, h in zip(flat, head, strict=True)]),
+        np.vstack([qd.density.q[h] for qd, h in zip(flat, head, strict=True)]),
+        which,
+        cutoff=cutoff,
+    )
+    low = np.minimum.reduceat(peak, np.concatenate([[0], np.cumsum([h.size for h in head])[:-1]]))
+    queries: list[list[_Query]] = []
+    k = 0
+    for qds in built:
+        qs = []
+        for link, name, qd in qds:
+            qs.append(_Query(link, name, qd, float(low[k]) - FLOOR_MARGIN, cutoff, stack, k))
+            k += 1
+        queries.append(qs)
+    usable = np.array([bool(q) for q in queries])
     rep.query_seconds = time.perf_counter() - t0
     if collision is True:
         col: SoftCollisionModel | None = SoftCollisionModel.from_features(features)
@@ -336,7 +419,8 @@ def generate_grasps(
             sk = np.flatnonzero(which == k)
             if not sk.size:
                 continue
-            s = qu.density.centres[rng.integers(len(qu.density), size=sk.size)]
+            kk = rng.integers(len(qu.density), size=sk.size)
+            s = pq_to_poses(qu.density.density.p[kk], qu.density.density.q[kk])
             h_w[sel[sk]] = s @ _inverse(palm_t_link[sk, qu.link])
     score = obj.terms(g, h_w, h_c)[0]
     rep.seed_best = float(score.max())
@@ -348,7 +432,15 @@ def generate_grasps(
         return float(pair[0] * (pair[1] / pair[0]) ** frac)
 
     for stage in range(stages):
-        for _ in range(steps):
+        n_keep = max(top_k, int(np.ceil(keep * g.shape[0])))
+        n_start, n_evals = int(g.shape[0]), 0
+        for step in range(steps):
+            if halve_every and stage < stages - 1 and step and step % halve_every == 0:
+                half = max(n_keep, (g.shape[0] + 1) // 2)
+                if half < g.shape[0]:
+                    order = np.argsort(-best_s, kind="stable")[:half]
+                    g, h_w, h_c, score = g[order], h_w[order], h_c[order], score[order]
+                    best_w, best_c, best_s = best_w[order], best_c[order], best_s[order]
             frac = k_step / max(1, total_steps - 1)
             k_step += 1
             n = g.shape[0]
@@ -359,21 +451,28 @@ def generate_grasps(
             for gi in np.unique(g):
                 sel = g == gi
                 nc[sel] = grasps[gi].config.clip(nc[sel])
-            ns = obj.terms(g, nw, nc)[0]
             temp = sched(temperature, frac)
+            with np.errstate(divide="ignore"):
+                log_u = np.log(rng.random(n))
+            # Metropolis: accept iff log_u < (ns - score) / temp, i.e. ns > score +
+            # temp log_u; a proposal below that before its collision term (<= 0)
+            # is rejected whatever that term is, so it is not computed.
+            with np.errstate(invalid="ignore"):
+                ns = obj.terms(g, nw, nc, reject_below=score + temp * log_u)[0]
+            n_evals += n
             with np.errstate(invalid="ignore", over="ignore"):
-                accept = np.log(rng.random(n)) < (ns - score) / temp
+                accept = log_u < (ns - score) / temp
             accept &= np.isfinite(ns)
             h_w[accept], h_c[accept], score[accept] = nw[accept], nc[accept], ns[accept]
             better = score > best_s
             best_w[better], best_c[better], best_s[better] = h_w[better], h_c[better], score[better]
-        rep.samples.append(int(g.shape[0]))
+        rep.samples.append(n_start)
         rep.steps.append(steps)
+        rep.stage_evaluations.append(n_evals)
         rep.best.append(float(best_s.max()))
         rep.seconds.append(time.perf_counter() - ts)
         ts = time.perf_counter()
         if stage < stages - 1:
-            n_keep = max(top_k, int(np.ceil(keep * g.shape[0])))
             order = np.argsort(-best_s, kind="stable")[:n_keep]
             g, best_w, best_c, best_s = g[order], best_w[order], best_c[order], best_s[order]
             h_w, h_c, score = best_w.copy(), best_c.copy(), best_s.copy()

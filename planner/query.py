@@ -17,13 +17,14 @@ draws, one pose composition.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from rpgrip.planner.contact_model import ContactModel, ContactModelError
-from rpgrip.planner.density import ObjectDensity, log_gaussian, sample_vmf4
+from rpgrip.planner.density import ObjectDensity, sample_vmf4
 from rpgrip.planner.errors import EmptyCloudError
 from rpgrip.planner.features import SurfaceFeatures
 
@@ -46,6 +47,56 @@ def poses_to_pq(poses: ArrayLike) -> tuple[FloatArray, FloatArray]:
     return t[:, :3, 3].copy(), q
 
 
+def rotation_quaternions(r: ArrayLike) -> FloatArray:
+    """Unit quaternions (M,4) xyzw, w >= 0, of rotation matrices (M,3,3) (Shepperd:
+    from the largest of 4 q_a^2, stable). Why: scipy's `Rotation.from_matrix` was
+    a tenth of a planning query (per-call checks); this is the same numbers."""
+    m = np.asarray(r, dtype=np.float64).reshape(-1, 3, 3)
+    m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    # 4 q_a q_b for a, b in (x, y, z, w).
+    o = np.empty((m.shape[0], 4, 4))
+    o[:, 0, 0] = 1.0 + m00 - m11 - m22
+    o[:, 1, 1] = 1.0 - m00 + m11 - m22
+    o[:, 2, 2] = 1.0 - m00 - m11 + m22
+    o[:, 3, 3] = 1.0 + m00 + m11 + m22
+    o[:, 0, 1] = o[:, 1, 0] = m01 + m10
+    o[:, 0, 2] = o[:, 2, 0] = m02 + m20
+    o[:, 1, 2] = o[:, 2, 1] = m12 + m21
+    o[:, 0, 3] = o[:, 3, 0] = m21 - m12
+    o[:, 1, 3] = o[:, 3, 1] = m02 - m20
+    o[:, 2, 3] = o[:, 3, 2] = m10 - m01
+    k = np.argmax(np.diagonal(o, axis1=1, axis2=2), axis=1)
+    q = o[np.arange(m.shape[0]), k]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return np.asarray(q, dtype=np.float64)
+
+
+def quat_multiply(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Hamilton products a b of unit quaternions (M,4) xyzw (the rotation a then b
+    in a's frame, as scipy's `Rotation.__mul__`, without its per-call overhead)."""
+    ax, ay, az, aw = a.T
+    bx, by, bz, bw = b.T
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=1,
+    )
+
+
+def quat_rotate(q: FloatArray, v: FloatArray) -> FloatArray:
+    """Vectors v (M,3) rotated by unit quaternions q (M,4) xyzw."""
+    u, w = q[:, :3], q[:, 3:]
+    t = 2.0 * np.cross(u, v)
+    return np.asarray(v + w * t + np.cross(u, t))
+
+
 def pq_to_poses(p: ArrayLike, q: ArrayLike) -> FloatArray:
     pa = np.asarray(p, dtype=np.float64).reshape(-1, 3)
     out = np.zeros((pa.shape[0], 4, 4))
@@ -63,13 +114,58 @@ def kernel_log(
     return np.asarray(-0.5 * sq / sigma_p**2 + kappa * (np.abs(dots) - 1.0))
 
 
-def _log_curvature_match(model: ContactModel, r: FloatArray) -> FloatArray:
-    """log(w_k N2(r_j | r_k)) for all features j (N,) and kernels k (K,) -> (N, K)."""
+def _log_curvature_match(
+    model: ContactModel, r: FloatArray, dtype: type[np.floating[Any]] = np.float64
+) -> NDArray[np.floating[Any]]:
+    """log(w_k N2(r_j | r_k)) for all features j (N,) and kernels k (K,) -> (N, K).
+
+    Expanded, |r_j - r_k|^2 = |r_j|^2 + |r_k|^2 - 2 r_j.r_k: one (N,2)x(2,K)
+    product instead of an (N,K,2) difference array. `dtype` float32 (what the
+    query sampling uses) halves the memory traffic of the (N, K) matrices, 2.5x
+    faster; its error is below 1e-4 nats for curvatures up to ~1e3 1/m, nothing
+    next to the Monte Carlo noise of the draws it steers."""
     d = model.density
-    return np.asarray(
-        np.log(np.maximum(d.weights, 1e-300))[None, :]
-        + log_gaussian(r[:, None, :], d.r[None, :, :], d.sigma_r)
-    )
+    inv = 1.0 / d.sigma_r**2
+    with np.errstate(divide="ignore"):
+        col = np.log(d.weights) - 0.5 * inv * np.einsum("ij,ij->i", d.r, d.r)
+    col -= np.log(2.0 * np.pi * d.sigma_r**2)
+    row = -0.5 * inv * np.einsum("ij,ij->i", r, r)
+    out = r.astype(dtype) @ (d.r.T * inv).astype(dtype)
+    out += row.astype(dtype)[:, None]
+    out += col.astype(dtype)[None, :]
+    return out
+
+
+def _logsumexp_rows_inplace(a: NDArray[np.floating[Any]]) -> FloatArray:
+    """log sum_k exp(a[:, k]) -> (N,) float64; overwrites a (no temporaries)."""
+    mx = a.max(axis=1, keepdims=True)
+    np.subtract(a, mx, out=a)
+    np.exp(a, out=a)
+    total = np.log(a.sum(axis=1, dtype=np.float64))
+    return np.asarray(np.asarray(mx[:, 0], dtype=np.float64) + total, dtype=np.float64)
+
+
+def _gumbel_argmax(lm: NDArray[np.floating[Any]], rng: np.random.Generator) -> NDArray[np.intp]:
+    """argmax_k (lm[i, k] + G[i, k]) per row, G = rng.gumbel(size=lm.shape): one
+    draw per row in proportion to exp(lm[i]), consuming the generator exactly as
+    `rng.gumbel` does (so plans stay what they were for a seed), but with the
+    two logs of G only where an entry can still win: G is monotone in the
+    uniform u it comes from (G = -log(-log(1 - u)), largest at the row's least u),
+    so an entry whose lm is more than G(min u) - G(u at the row's top lm) below
+    the top lm cannot win. (rng.gumbel redraws a u of exactly 0: p = 2^-53.)"""
+    u = rng.random(lm.shape)  # the doubles rng.gumbel would take
+
+    def gumbel(x: NDArray[np.floating[Any]]) -> FloatArray:
+        with np.errstate(divide="ignore"):
+            return np.asarray(-np.log(-np.log(1.0 - x)))
+
+    rows = np.arange(lm.shape[0])
+    k0 = np.argmax(lm, axis=1)
+    floor = lm[rows, k0] + gumbel(u[rows, k0]) - gumbel(u.min(axis=1))  # G falls with u
+    cand = np.nonzero(lm >= (floor - 1e-9 * (1.0 + np.abs(floor)))[:, None])  # rounding margin
+    score = np.full(lm.shape, -np.inf)
+    score[cand] = lm[cand] + gumbel(u[cand])
+    return np.asarray(np.argmax(score, axis=1), dtype=np.intp)
 
 
 @dataclass(frozen=True)
@@ -152,9 +248,8 @@ def query_density(
     step = max(1, _CHUNK // nk)
     log_m = np.empty(nf)
     for s in range(0, nf, step):
-        lm = _log_curvature_match(model, features.r[s : s + step])
-        mx = lm.max(axis=1)
-        log_m[s : s + step] = mx + np.log(np.exp(lm - mx[:, None]).sum(axis=1))
+        lm = _log_curvature_match(model, features.r[s : s + step], np.float32)
+        log_m[s : s + step] = _logsumexp_rows_inplace(lm)
     with np.errstate(divide="ignore"):
         logit = np.log(w_obj) + log_m
     top = logit.max()
@@ -167,16 +262,16 @@ def query_density(
     log_match = float(top + np.log(prob.sum()))
     j = rng.choice(nf, size=n, p=prob / prob.sum())
     # A contact kernel per draw, conditional on the drawn feature's curvature.
-    lm = _log_curvature_match(model, features.r[j])  # (n, K), n*K bounded by the caller's n
-    k = np.argmax(lm + rng.gumbel(size=lm.shape), axis=1)
+    k = _gumbel_argmax(_log_curvature_match(model, features.r[j]), rng)
     up = dm.p[k]
     uq = dm.q[k]
     if noise:
         up = up + rng.normal(scale=dm.sigma_p, size=up.shape)
         uq = sample_vmf4(uq, dm.kappa, rng)
-    rv = Rotation.from_quat(features.q[j])
-    p = features.p[j] + rv.apply(up)
-    q = np.asarray((rv * Rotation.from_quat(uq)).as_quat()).reshape(-1, 4)
+    v = features.q[j]
+    p = features.p[j] + quat_rotate(v, up)
+    q = quat_multiply(v, uq)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
     dens = ObjectDensity(
         p, q, np.zeros((n, 2)), sigma_p=dm.sigma_p, kappa=dm.kappa, sigma_r=dm.sigma_r

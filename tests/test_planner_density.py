@@ -9,6 +9,7 @@ from scipy.special import ive
 
 from rpgrip.planner.density import (
     ObjectDensity,
+    PoseDensityStack,
     log_gaussian,
     log_vmf_antipodal,
     sample_vmf4,
@@ -16,6 +17,7 @@ from rpgrip.planner.density import (
 )
 from rpgrip.planner.errors import DensityError
 from rpgrip.planner.features import SurfaceFeatures
+from rpgrip.planner.query import _gumbel_argmax, rotation_quaternions
 
 
 def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -179,3 +181,62 @@ def test_from_features_and_bad_arguments() -> None:
         d.log_density(np.full((2, 3), np.nan), q[:2], np.zeros((2, 2)))
     with pytest.raises(DensityError):
         d.sample(-1, rng)
+
+
+def _pose_sum(d: ObjectDensity, p: np.ndarray, q: np.ndarray, cutoff: float) -> np.ndarray:
+    """log sum_j w_j N3 Theta over kernels within the joint cutoff, pair by pair."""
+    dp2 = ((p[:, None, :] - d.p[None]) ** 2).sum(-1) / d.sigma_p**2
+    t = np.abs(q @ d.q.T)
+    metric = dp2 + 2.0 * d.kappa * (1.0 - t)
+    lk = (
+        np.log(d.weights)[None]
+        + log_gaussian(p[:, None, :], d.p[None], d.sigma_p)
+        + log_vmf_antipodal(q[:, None, :], d.q[None], d.kappa)
+    )
+    lk = np.where(metric <= cutoff**2, lk, -np.inf)
+    mx = lk.max(axis=1)
+    ok = np.isfinite(mx)
+    out = np.full(len(p), -np.inf)
+    out[ok] = mx[ok] + np.log(np.exp(lk[ok] - mx[ok, None]).sum(axis=1))
+    return out
+
+
+def test_pose_density_stack_matches_the_pairwise_sum() -> None:
+    """k-nearest pass, ball fallback (crowded kernels) and the position-cell filter
+    give the plain sum over the kernels inside the cutoff."""
+    rng = np.random.default_rng(11)
+    dens = []
+    for n, spread in ((300, 0.02), (50, 0.005), (800, 0.003)):  # the last: > 32 in reach
+        q = _unit(rng, n)
+        w = rng.uniform(0.5, 1.5, n)
+        dens.append(ObjectDensity(rng.normal(scale=spread, size=(n, 3)), q, np.zeros((n, 2)), w))
+    stack = PoseDensityStack(dens)
+    which = rng.integers(3, size=600)
+    k = np.array([rng.integers(len(dens[i])) for i in which])
+    p = np.array([dens[i].p[j] for i, j in zip(which, k, strict=True)])
+    p += rng.normal(scale=0.006, size=p.shape)
+    p[:50] += 0.3  # far from every kernel
+    q = sample_vmf4(np.array([dens[i].q[j] for i, j in zip(which, k, strict=True)]), 60.0, rng)
+    got = stack.log_density(p, q, which)
+    for i, d in enumerate(dens):
+        sel = which == i
+        want = _pose_sum(d, p[sel], q[sel], 4.0)
+        assert np.array_equal(np.isfinite(got[sel]), np.isfinite(want))
+        fin = np.isfinite(want)
+        assert fin.sum() > 20
+        np.testing.assert_allclose(got[sel][fin], want[fin], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(d.log_pose_density(p[sel], q[sel]), got[sel], atol=1e-12)
+    assert np.isneginf(got[:50]).all()
+
+
+def test_rotation_quaternions_and_gumbel_draws_match_scipy_and_numpy() -> None:
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.random(2000, random_state=3)
+    want = r.as_quat()
+    want[want[:, 3] < 0] *= -1.0
+    np.testing.assert_allclose(rotation_quaternions(r.as_matrix()), want, atol=1e-12)
+    lm = np.random.default_rng(4).normal(size=(500, 200)) * 6.0
+    lm[:, 7] = -np.inf  # a zero-weight kernel is never drawn
+    a = np.argmax(lm + np.random.default_rng(5).gumbel(size=lm.shape), axis=1)
+    assert np.array_equal(_gumbel_argmax(lm, np.random.default_rng(5)), a)

@@ -84,6 +84,16 @@ def test_voxel_downsampling_reduces_points() -> None:
     assert len(coarse) < len(fine) < len(pts)
 
 
+def test_read_only_cloud_gives_the_same_features() -> None:
+    pts = _sphere_cap(np.random.default_rng(5), 20000)
+    frozen = pts.copy()
+    frozen.setflags(write=False)
+    a = compute_features(pts, [0, 0, 1.0])
+    b = compute_features(frozen, [0, 0, 1.0])
+    assert np.array_equal(a.p, b.p) and np.array_equal(a.q, b.q) and np.array_equal(a.r, b.r)
+    assert np.array_equal(frozen, pts)  # the caller's array is untouched
+
+
 @pytest.mark.parametrize(
     ("points", "error"),
     [
