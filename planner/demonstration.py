@@ -34,7 +34,8 @@ from rpgrip.planner.errors import PlannerError
 FloatArray = NDArray[np.float64]
 
 DEMONSTRATION_KIND = "rpgrip-demonstration"
-DEMONSTRATION_VERSION = 1
+DEMONSTRATION_VERSION = 2  # 2: optional views (a cloud scanned from several sides)
+READABLE_VERSIONS = (1, 2)
 
 
 class DemonstrationError(PlannerError):
@@ -73,6 +74,11 @@ class Demonstration:
     motor: MotorCommand
     object_name: str
     gripper: str = DEFAULT_SPEC.name
+    # A cloud merged from several views (a turntable scan): the view of each point
+    # (N,) and each view's camera position (K, 3) in the cloud's frame, so normals
+    # are oriented per view. None: one view, from `camera`.
+    views: NDArray[np.intp] | None = None
+    cameras: FloatArray | None = None
 
     def __post_init__(self) -> None:
         cloud = np.array(self.cloud, dtype=np.float64)
@@ -103,6 +109,28 @@ class Demonstration:
         for name, arr in (("cloud", cloud), ("camera", cam), ("h_w", hw), ("h_c", hc)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        if (self.views is None) != (self.cameras is None):
+            raise DemonstrationError("views and cameras come together (or neither)")
+        if self.views is not None and self.cameras is not None:
+            views = np.array(self.views).reshape(-1)
+            cams = np.array(self.cameras, dtype=np.float64)
+            if views.shape != (cloud.shape[0],) or not np.issubdtype(views.dtype, np.integer):
+                raise DemonstrationError(f"views must be one integer per point, got {views.shape}")
+            if cams.ndim != 2 or cams.shape[1] != 3 or not np.isfinite(cams).all():
+                raise DemonstrationError(f"cameras must be finite (K, 3), got {cams.shape}")
+            if views.min() < 0 or views.max() >= cams.shape[0]:
+                raise DemonstrationError(f"view indices outside 0..{cams.shape[0] - 1}")
+            views = views.astype(np.intp)
+            for name, arr in (("views", views), ("cameras", cams)):
+                arr.setflags(write=False)
+                object.__setattr__(self, name, arr)
+
+    def view_clouds(self) -> list[tuple[FloatArray, FloatArray]]:
+        """(points, camera) per view: one pair for a single-view demonstration."""
+        if self.views is None or self.cameras is None:
+            return [(self.cloud, self.camera)]
+        return [(self.cloud[self.views == k], self.cameras[k]) for k in range(len(self.cameras))
+                if (self.views == k).any()]  # fmt: skip
         object.__setattr__(self, "motor", _check_motor(self.motor))
 
     def metadata(self) -> dict[str, Any]:
@@ -129,8 +157,9 @@ class Demonstration:
             raise DemonstrationFileError(f"cannot write demonstration {out}: {e}") from e
         try:
             with os.fdopen(fd, "wb") as f:
+                extra = {} if self.views is None else {"views": self.views, "cameras": self.cameras}
                 np.savez_compressed(
-                    f, meta=np.array(meta), cloud=self.cloud, h_w=self.h_w, h_c=self.h_c
+                    f, meta=np.array(meta), cloud=self.cloud, h_w=self.h_w, h_c=self.h_c, **extra
                 )
                 f.flush()
                 os.fsync(f.fileno())
@@ -164,10 +193,11 @@ class Demonstration:
             raise DemonstrationFileError(
                 f"{p}: expected a {DEMONSTRATION_KIND!r} file, found {got!r}"
             )
-        if meta.get("version") != DEMONSTRATION_VERSION:
+        if meta.get("version") not in READABLE_VERSIONS:
             raise DemonstrationFileError(
                 f"{p}: demonstration format version {meta.get('version')!r}, this rpgrip "
-                f"reads version {DEMONSTRATION_VERSION}: record the demonstration again"
+                f"reads versions {', '.join(map(str, READABLE_VERSIONS))}: record the "
+                "demonstration again"
             )
         if gripper is not None and meta.get("gripper") != gripper:
             raise GripperMismatchError(
@@ -186,6 +216,8 @@ class Demonstration:
                 motor=motor,
                 object_name=str(meta["object"]),
                 gripper=str(meta["gripper"]),
+                views=data.get("views"),
+                cameras=data.get("cameras"),
             )
         except DemonstrationError as e:
             raise DemonstrationFileError(f"{p}: invalid demonstration ({e})") from e

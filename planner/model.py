@@ -42,7 +42,12 @@ from rpgrip.planner.contact_model import (
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.density import ObjectDensity
 from rpgrip.planner.errors import DensityError, PlannerError
-from rpgrip.planner.features import DEFAULT_RADIUS, DEFAULT_VOXEL_SIZE, compute_features
+from rpgrip.planner.features import (
+    DEFAULT_RADIUS,
+    DEFAULT_VOXEL_SIZE,
+    SurfaceFeatures,
+    compute_features,
+)
 from rpgrip.planner.grasp_optimisation import (
     DEFAULT_CONFIG_SIGMA,
     DEFAULT_TOP_K,
@@ -260,6 +265,29 @@ def _grasp_from(i: int, gm: dict[str, Any], data: dict[str, Any]) -> TrainedGras
 # --- learning and planning -------------------------------------------------------------
 
 
+def demonstration_features(
+    demo: Demonstration, *, voxel_size: float = DEFAULT_VOXEL_SIZE, radius: float = DEFAULT_RADIUS
+) -> SurfaceFeatures:
+    """Surface features of a demonstration's cloud, each view's normals oriented
+    towards its own camera; where views overlap, one feature per voxel is kept."""
+    parts = [
+        # (a copy: the demonstration's arrays are read-only, open3d wants writeable ones)
+        compute_features(np.array(pts), cam, voxel_size=voxel_size, radius=radius)
+        for pts, cam in demo.view_clouds()
+    ]
+    if len(parts) == 1:
+        return parts[0]
+    p = np.concatenate([f.p for f in parts])
+    _, first = np.unique(np.floor(p / voxel_size).astype(np.int64), axis=0, return_index=True)
+    keep = np.sort(first)
+    return SurfaceFeatures(
+        p=p[keep],
+        q=np.concatenate([f.q for f in parts])[keep],
+        r=np.concatenate([f.r for f in parts])[keep],
+        normals=np.concatenate([f.normals for f in parts])[keep],
+    )
+
+
 RP_CONFIG_SIGMA = 1.0 * DEG  # rad: an RP setting is chosen, not a compliance
 
 
@@ -313,8 +341,7 @@ def learn_model(
     grasps, results, sources, skipped = [], [], [], []
     for i, d in enumerate(demos):
         name = names[i] if names is not None else f"{i}:{d.object_name}"
-        # (a copy: the demonstration's arrays are read-only, open3d wants writeable ones)
-        feats = compute_features(np.array(d.cloud), d.camera, voxel_size=voxel_size, radius=radius)
+        feats = demonstration_features(d, voxel_size=voxel_size, radius=radius)
         h_w, h_c = d.h_w, d.h_c
         if optimise:
             res = optimise_demonstration(feats, h_w, h_c, hand, seed=seed + i, name=name)

@@ -203,11 +203,11 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                 pushed = float(np.linalg.norm(sim.object_centre(name) - start))
                 res.pushed_on_approach_cm = round(pushed * 100, 2)
                 if snap is not None:
-                    res.snapshots.append(str(sim.snapshot(snap / f"{tag}_grip.png")))
+                    res.snapshots.append(str(sim.snapshot_object(snap / f"{tag}_grip.png", name)))
                 with stage("lift_hold"):
                     outcome = lift_and_hold(sim, arm, gripper, name)
                 if snap is not None:
-                    res.snapshots.append(str(sim.snapshot(snap / f"{tag}_lifted.png")))
+                    res.snapshots.append(str(sim.snapshot_object(snap / f"{tag}_lifted.png", name)))
                 res.success, res.lifted_cm = outcome.success, round(outcome.lifted * 100, 2)
                 res.reason = outcome.reason
                 if not outcome.success and pushed > PUSHED_ON_APPROACH:

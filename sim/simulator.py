@@ -298,6 +298,16 @@ class Simulator:
             world.snapshot(path, eye=tuple(eye), target=tuple(target))
         return Path(path)
 
+    def snapshot_object(self, path: str | Path, name: str) -> Path:
+        """A PNG of an object and the hand around it, from the front right at a
+        fixed offset (however the palm is turned, the arm stays out of the view)."""
+        c = self.object_centre(name)
+        eye = (float(c[0]) + 0.25, float(c[1]) - 0.25, float(c[2]) + 0.12)
+        target = (float(c[0]), float(c[1]), float(c[2]) + 0.03)
+        with self.locked() as world:
+            world.snapshot(path, eye=eye, target=target)
+        return Path(path)
+
     def physics_link(self, name: str) -> int:
         """pybullet link index of a named link of the arm + gripper."""
         assert self.world is not None and self.robot is not None

@@ -161,9 +161,8 @@ def record_demonstration(
     rec = DemonstrationRecord(taught.name, taught.object)
     name = sim.object_names()[0]
     arm.move_to(np.asarray(CAPTURE_Q))
-    cloud = turntable_cloud(sim, name, views)
+    cloud, view_of_point, cameras = turntable_cloud(sim, name, views)
     rec.cloud_points = int(cloud.shape[0])
-    camera_eye = sim.camera_position()
     gripper.open(timeout=5.0)
     sim.turn_rp_joints_by_hand(np.radians(taught.rp_deg))
     h_c_open = gripper.joint_state().h_c
@@ -176,7 +175,7 @@ def record_demonstration(
         f"object {sim.object_centre(name).round(3)} top {sim.object_aabb(name)[1][2]:.3f}"
     )
     if snapshots is not None:
-        _side_snapshot(sim, name, Path(snapshots) / f"{taught.name}_before.png")
+        sim.snapshot_object(Path(snapshots) / f"{taught.name}_before.png", name)
     command = grip_command(gripper, taught.effort, taught.travel)
     rec.verdict = gripper.grasp(command, timeout=6.0)
     rec.rp_locked = dict(gripper.rp_locked)
@@ -188,17 +187,19 @@ def record_demonstration(
     rec.h_w_error_mm = float(np.linalg.norm(h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
     demo = Demonstration(
         cloud=cloud,
-        camera=camera_eye,
+        camera=cameras[0],
+        views=view_of_point,
+        cameras=cameras,
         h_w=_rigid(h_w),
         h_c=state.h_c,
         motor=command,
         object_name=taught.object,
     )
     if snapshots is not None:
-        _side_snapshot(sim, name, Path(snapshots) / f"{taught.name}_grip.png")
+        sim.snapshot_object(Path(snapshots) / f"{taught.name}_grip.png", name)
     trial = lift_and_hold(sim, arm, gripper, name)
     if snapshots is not None:
-        sim.snapshot(Path(snapshots) / f"{taught.name}_lifted.png")
+        sim.snapshot_object(Path(snapshots) / f"{taught.name}_lifted.png", name)
     rec.held, rec.reason = trial.success, trial.reason
     gripper.open(timeout=5.0)
     if out is not None:
@@ -209,20 +210,24 @@ def record_demonstration(
     return demo, rec
 
 
-def turntable_cloud(sim: Simulator, name: str, views: int = TURNTABLE_VIEWS) -> np.ndarray:
-    """The training object's cloud from `views` turns of a turntable about its
-    vertical axis (as a lab scans a training object), in the frame of its pose
-    now: each capture is turned back by its known angle. The physics is paused
-    throughout and the object put back exactly where it was. Test objects are
-    only ever seen from the one view (`capture_object_cloud`)."""
+def turntable_cloud(
+    sim: Simulator, name: str, views: int = TURNTABLE_VIEWS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The training object scanned on a turntable about its vertical axis from
+    `views` sides (as a lab scans a training object), in the frame of its pose
+    now: each capture is turned back by its known angle, and so is the camera
+    it was seen from. Returns (points (N,3), view of each point (N,), camera per
+    view (K,3)). The physics is paused throughout and the object put back
+    exactly where it was. Test objects are only ever seen from the one view."""
     if views < 1:
         raise ValueError(f"views must be >= 1, got {views}")
-    parts = []
+    parts, owner, cameras = [], [], []
     with sim.locked() as world:
         if world.camera is None:
             raise RuntimeError(f"scene {world.scene_name!r} has no camera")
         home = world.pose(name)
         centre = sim.object_centre(name)
+        eye = np.asarray(world.camera.calibrated_pose.position, dtype=float)
         try:
             for k in range(views):
                 turn = np.eye(4)
@@ -232,17 +237,11 @@ def turntable_cloud(sim: Simulator, name: str, views: int = TURNTABLE_VIEWS) -> 
                 pts = capture_object_cloud(world.camera.point_cloud())
                 back = np.linalg.inv(turn)
                 parts.append(pts @ back[:3, :3].T + back[:3, 3])
+                owner.append(np.full(len(pts), k, dtype=np.intp))
+                cameras.append(back[:3, :3] @ eye + back[:3, 3])
         finally:
             world.set_pose(name, home)
-    return np.vstack(parts)
-
-
-def _side_snapshot(sim: Simulator, name: str, path: Path) -> None:
-    """A PNG from beside the object at its height (what the fingers straddle)."""
-    c = sim.object_centre(name)
-    with sim.locked() as world:
-        world.snapshot(path, eye=(float(c[0]) + 0.25, float(c[1]) - 0.25, float(c[2]) + 0.08),
-                       target=(float(c[0]), float(c[1]), float(c[2]) + 0.04))  # fmt: skip
+    return np.vstack(parts), np.concatenate(owner), np.array(cameras)
 
 
 def _rigid(t: np.ndarray) -> np.ndarray:
