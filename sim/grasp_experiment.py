@@ -480,10 +480,16 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         f"{len(config.models)} model sets ({config.workers} workers)")  # fmt: skip
     bar = Progress(len(specs), "trials")
 
+    finished: dict[int, dict[str, Any]] = {}
+    partial = config.work_dir / "trials_so_far.json"
+
     def done(i: int, r: dict[str, Any]) -> None:
         s = specs[i]
         what = r.get("crashed") or ("held" if r.get("success") else r.get("reason", ""))
         bar.update(f"{s.object_label} pose {s.pose} {s.model_set}: {what}")
+        finished[i] = r  # kept on disk as it goes: an interrupted run loses no trial
+        write_json_atomic(partial, {"trials": [finished[k] for k in sorted(finished)],
+                                    "of": len(specs)})  # fmt: skip
 
     raw = run_jobs("trial", [asdict(s) for s in specs], workers=config.workers,
                    timeout=TRIAL_TIMEOUT, on_done=done)  # fmt: skip
