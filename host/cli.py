@@ -13,7 +13,6 @@ from collections.abc import Callable
 from typing import Any
 
 from rpgrip.planner.commands import add_commands as add_planner_commands
-from rpgrip.sim.calibration_session import add_commands as add_calibration_commands
 from rpgrip.sim.commands import add_commands as add_experiment_commands
 
 Handler = Callable[[argparse.Namespace], int]
@@ -231,7 +230,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_planner_commands(sub, bsub)
     add_experiment_commands(sub, bsub)
-    add_calibration_commands(sub)
     return parser
 
 

@@ -30,7 +30,6 @@ time. The lab clamps its calibration blocks; here they are fixed bodies.
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -567,18 +566,3 @@ def calibrate_sim(out: str | Path, data: str | Path | None = None, seed: int = 0
         log("  " + line)
     log(f"sensor model written to {out}")
     return fit
-
-
-def _cmd_calibrate_sim(args: argparse.Namespace) -> int:
-    calibrate_sim(args.out, args.data, args.seed)
-    return 0
-
-
-def add_commands(sub: Any) -> None:
-    """Register `rpgrip calibrate-sim` on the top-level subparsers."""
-    p = sub.add_parser("calibrate-sim", help="record a calibration session in the simulator "
-                       "(trackers on the links) and fit the sensor model (eq. 2)")  # fmt: skip
-    p.add_argument("--out", required=True, help="sensor model JSON to write")
-    p.add_argument("--data", help="also keep the recording (.npz, as `rpgrip calibrate` reads)")
-    p.add_argument("--seed", type=int, default=0, help="the simulated gripper (sensor errors)")
-    p.set_defaults(func=_cmd_calibrate_sim)

@@ -92,6 +92,13 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return 0 if all(r.get("path") for r in records) else 1
 
 
+def _cmd_calibrate_sim(args: argparse.Namespace) -> int:
+    from rpgrip.sim.calibration_session import calibrate_sim
+
+    calibrate_sim(args.out, args.data, args.seed)
+    return 0
+
+
 def _common(p: argparse.ArgumentParser, work_dir: str, poses: int, snapshots: int) -> None:
     p.add_argument("--poses", type=int, default=poses, help="random stable poses per object")
     p.add_argument("--seed", type=int, default=0)
@@ -111,7 +118,8 @@ def _common(p: argparse.ArgumentParser, work_dir: str, poses: int, snapshots: in
 
 
 def add_commands(sub: Any, bench_sub: Any) -> None:
-    """Register demo, record and bench grasp on the `rpgrip` parsers."""
+    """Register demo, record, calibrate-sim and bench grasp on the `rpgrip` parsers
+    (their machinery is imported when they run, so `rpgrip --help` stays light)."""
     demo = sub.add_parser("demo", help="the whole pipeline on a few objects in the simulator")
     demo.add_argument("--objects", nargs="+", default=list(DEMO_OBJECTS),
                       help="object-list lines (ycb:011_banana, 'box 0.04 0.05 0.1')")  # fmt: skip
@@ -127,6 +135,13 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     rec.add_argument("--sensor-model", default="calibrate",
                      help="'calibrate', 'nominal', or a sensor-model JSON")  # fmt: skip
     rec.set_defaults(func=_cmd_record)
+
+    cal = sub.add_parser("calibrate-sim", help="record a calibration session in the simulator "
+                         "(trackers on the links) and fit the sensor model (eq. 2)")  # fmt: skip
+    cal.add_argument("--out", required=True, help="sensor model JSON to write")
+    cal.add_argument("--data", help="also keep the recording (.npz, as `rpgrip calibrate` reads)")
+    cal.add_argument("--seed", type=int, default=0, help="the simulated gripper (sensor errors)")
+    cal.set_defaults(func=_cmd_calibrate_sim)
 
     bg = bench_sub.add_parser("grasp", help="the end-to-end experiment (paper Table 2)")
     bg.add_argument("--objects", default="test",
