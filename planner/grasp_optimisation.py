@@ -11,11 +11,18 @@ query densities Q_i (eq. 5) of its links are built; then
    Q_i), and h_c ~ C^g; the wrist is h_w = s_i (palm_T_i(h_c))^-1;
 2. the objective (log of the product of eq. 6)
 
-       J(h_w, h_c) = sum_i max(log Q_i(h_w o palm_T_i(h_c)), floor_i)
-                     + log C^g(h_c) + log W(h_w, h_c)
+       J(h_w, h_c) = [ sum_i max(log Q_i(h_w o palm_T_i(h_c)), floor_i)
+                       + log C^g(h_c) + log W(h_w, h_c) ] * n_mean / n_g
 
    (floor_i: far below any kernel's peak, so a link off its density costs a
-   bounded amount instead of -inf, and annealing moves can still recover);
+   bounded amount instead of -inf, and annealing moves can still recover).
+   n_g, the number of links grasp g has contact models for (n_mean: its mean over
+   the grasps), makes J the log of the product's geometric mean per link, in the
+   units of an average grasp: eq. 6 compares samples of one grasp,
+   but ranked across grasps the raw product favours whichever grasp has the
+   most modelled links (each log Q_i of a touching link is positive), so a
+   five-link envelope outranked every pinch on every object, its own
+   demonstrated cloud included. Within one grasp the order is eq. 6's;
 3. staged simulated annealing over all samples at once (numpy batches):
    Metropolis moves of h_w position, h_w orientation (about the palm origin)
    and h_c, with a temperature and step sizes falling geometrically; at the end
@@ -170,12 +177,13 @@ class GraspCandidate:
     name: str
     h_w: FloatArray  # (4, 4)
     h_c: FloatArray  # (14,)
-    log_likelihood: float
+    log_likelihood: float  # log of eq. 6's product: log_contact + log_config + log_collision
     log_contact: float  # sum over links of log Q_i (floored)
     log_config: float
     log_collision: float
     link_log_q: dict[str, float]
     motor: MotorCommand
+    score: float = float("nan")  # what the ranking used: log_likelihood per modelled link
 
 
 @dataclass
@@ -292,10 +300,14 @@ class _Objective:
             config[sel] = self.grasps[gi].config.log_likelihood(h_c[sel])
         contact = self.contact(g, links)
         coll = np.zeros(m)
+        counts = self.q_valid.sum(axis=1)
+        # n_mean / n_g: per link, scaled back to the grasps' mean link count, so one
+        # grasp alone is scored (and annealed, at the same temperatures) as before.
+        per_link = counts[counts > 0].mean() / np.maximum(1, counts[g])
         if self.collision is not None:
             rows = np.arange(m)
             if reject_below is not None:
-                part = contact + config
+                part = (contact + config) * per_link
                 # A margin for rounding: skip only clear rejections.
                 skip = part < reject_below - 1e-9 * (1.0 + np.abs(reject_below))
                 coll[skip] = -np.inf
@@ -303,7 +315,7 @@ class _Objective:
             if rows.size:
                 pen = self.collision.link_penalties_fast(self.collision_hand, links[rows])
                 coll[rows] = -self.collision.gamma * pen.sum(axis=-1)
-        return contact + config + coll, contact, config, coll
+        return (contact + config + coll) * per_link, contact, config, coll
 
     def link_terms(self, gi: int, h_w: FloatArray, h_c: FloatArray) -> dict[str, float]:
         links = self.hand.world_link_poses(h_w[None], h_c[None])[0]
@@ -492,7 +504,8 @@ def generate_grasps(
                 name=grasps[gi].name,
                 h_w=best_w[i].copy(),
                 h_c=best_c[i].copy(),
-                log_likelihood=float(tot[i]),
+                log_likelihood=float(con[i] + cfg[i] + coll[i]),
+                score=float(tot[i]),
                 log_contact=float(con[i]),
                 log_config=float(cfg[i]),
                 log_collision=float(coll[i]),

@@ -288,6 +288,10 @@ def demonstration_features(
     )
 
 
+# A grasp holds by opposition: a demonstration whose contact models sit on one
+# finger alone (the others off the seen surface) matches any surface patch, and
+# ranked per link (eq. 6 as generate_grasps scores it) it would win everywhere.
+OPPOSITION_FINGERS = 2
 RP_CONFIG_SIGMA = 1.0 * DEG  # rad: an RP setting is chosen, not a compliance
 
 
@@ -313,6 +317,7 @@ def learn_model(
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     radius: float = DEFAULT_RADIUS,
     skip_no_contact: bool = False,
+    min_fingers: int = 1,
 ) -> tuple[GraspModel, list[KinaestheticResult]]:
     """One trained grasp per demonstration (its cloud is the object's cloud).
 
@@ -322,6 +327,9 @@ def learn_model(
     skip_no_contact: a demonstration whose estimated hand pose touches nothing (the
     paper's "contact models were not created": a poor h_c estimate) is left out
     and listed in `learner["skipped"]` instead of failing the whole model.
+    min_fingers: a demonstration with contact models on fewer fingers is refused
+    (NoContactError; skipped with skip_no_contact). The paper sets no such rule
+    (1); the experiment asks for opposition (`OPPOSITION_FINGERS`).
     Returns the model and the optimisation results ([] without `optimise`)."""
     if not demos:
         raise ModelError("no demonstrations given: learning needs at least one")
@@ -356,6 +364,14 @@ def learn_model(
                 raise
             skipped.append({"name": name, "object": d.object_name, "reason": str(exc)})
             continue
+        fingers = {m.name.split("_")[0] for m in grasp.contacts.models if m.name != "palm"}
+        if len(fingers) < min_fingers:
+            links = ", ".join(m.name for m in grasp.contacts.models)
+            reason = f"contact models on {len(fingers)} finger(s) only ({links}): no opposition"
+            if not skip_no_contact:
+                raise NoContactError(f"{name}: {reason}")
+            skipped.append({"name": name, "object": d.object_name, "reason": reason})
+            continue
         grasps.append(grasp)
         sources.append({"file": files[i] if files is not None else None, "object": d.object_name})
     if not grasps:
@@ -376,6 +392,7 @@ def learn_model(
         "lambda": DEFAULT_LAMBDA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "skipped": skipped,
+        "min_fingers": int(min_fingers),
     }
     model = GraspModel(tuple(grasps), spec.name, tuple(sources), bool(optimise), learner)
     return model, results
@@ -439,6 +456,7 @@ def candidates_to_json(candidates: Sequence[GraspCandidate]) -> list[dict[str, A
             "name": c.name,
             "h_w": [[float(v) for v in row] for row in np.asarray(c.h_w)],
             "h_c": [float(v) for v in c.h_c],
+            "score": _finite(c.score),
             "log_likelihood": _finite(c.log_likelihood),
             "log_contact": _finite(c.log_contact),
             "log_config": _finite(c.log_config),

@@ -415,7 +415,7 @@ def learn_models(
 ) -> dict[str, str]:
     """The model sets from the recorded demonstrations -> {set name: model path}."""
     from rpgrip.planner.demonstration import Demonstration
-    from rpgrip.planner.model import learn_model
+    from rpgrip.planner.model import OPPOSITION_FINGERS, learn_model
 
     paths = [r["path"] for r in records if r.get("path")]
     if not paths:
@@ -430,7 +430,7 @@ def learn_models(
         model, _ = learn_model(
             demos, optimise=m == "optimised", seed=config.seed, names=names, files=paths,
             report_dir=config.work_dir / "kinaesthetic" if m == "optimised" else None,
-            skip_no_contact=True,
+            skip_no_contact=True, min_fingers=OPPOSITION_FINGERS,
         )  # fmt: skip
         for k in model.learner.get("skipped", []):
             log(f"  {m}: {k['name']} left out: {k['reason']}")
