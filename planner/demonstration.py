@@ -112,18 +112,23 @@ class Demonstration:
         if (self.views is None) != (self.cameras is None):
             raise DemonstrationError("views and cameras come together (or neither)")
         if self.views is not None and self.cameras is not None:
-            views = np.array(self.views).reshape(-1)
+            raw_views = np.array(self.views).reshape(-1)
             cams = np.array(self.cameras, dtype=np.float64)
-            if views.shape != (cloud.shape[0],) or not np.issubdtype(views.dtype, np.integer):
-                raise DemonstrationError(f"views must be one integer per point, got {views.shape}")
+            if raw_views.shape != (cloud.shape[0],) or not np.issubdtype(
+                raw_views.dtype, np.integer
+            ):
+                raise DemonstrationError(
+                    f"views must be one integer per point, got {raw_views.shape}"
+                )
             if cams.ndim != 2 or cams.shape[1] != 3 or not np.isfinite(cams).all():
                 raise DemonstrationError(f"cameras must be finite (K, 3), got {cams.shape}")
-            if views.min() < 0 or views.max() >= cams.shape[0]:
+            if raw_views.min() < 0 or raw_views.max() >= cams.shape[0]:
                 raise DemonstrationError(f"view indices outside 0..{cams.shape[0] - 1}")
-            views = views.astype(np.intp)
-            for name, arr in (("views", views), ("cameras", cams)):
-                arr.setflags(write=False)
-                object.__setattr__(self, name, arr)
+            views = raw_views.astype(np.intp)
+            views.setflags(write=False)
+            cams.setflags(write=False)
+            object.__setattr__(self, "views", views)
+            object.__setattr__(self, "cameras", cams)
 
     def view_clouds(self) -> list[tuple[FloatArray, FloatArray]]:
         """(points, camera) per view: one pair for a single-view demonstration."""
@@ -157,10 +162,15 @@ class Demonstration:
             raise DemonstrationFileError(f"cannot write demonstration {out}: {e}") from e
         try:
             with os.fdopen(fd, "wb") as f:
-                extra = {} if self.views is None else {"views": self.views, "cameras": self.cameras}
-                np.savez_compressed(
-                    f, meta=np.array(meta), cloud=self.cloud, h_w=self.h_w, h_c=self.h_c, **extra
-                )
+                arrays: dict[str, Any] = {
+                    "meta": np.array(meta),
+                    "cloud": self.cloud,
+                    "h_w": self.h_w,
+                    "h_c": self.h_c,
+                }
+                if self.views is not None and self.cameras is not None:
+                    arrays.update(views=self.views, cameras=self.cameras)
+                np.savez_compressed(f, **arrays)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, out)

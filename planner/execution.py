@@ -71,9 +71,10 @@ def capture_object_cloud(
     depth) are dropped; EmptyCloudError if fewer than MIN_OBJECT_POINTS are left."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     lo, hi = np.asarray(box[0], dtype=float), np.asarray(box[1], dtype=float)
-    keep = np.isfinite(pts).all(axis=1)
-    keep[keep] = ((pts[keep] >= lo) & (pts[keep] <= hi)).all(axis=1)
-    out = pts[keep]
+    finite = np.isfinite(pts).all(axis=1)
+    inside = np.zeros(len(pts), dtype=bool)
+    inside[finite] = ((pts[finite] >= lo) & (pts[finite] <= hi)).all(axis=1)
+    out = pts[inside]
     if out.shape[0] < MIN_OBJECT_POINTS:
         raise EmptyCloudError(
             f"only {out.shape[0]} cloud points inside the workspace box {lo}..{hi}: "
@@ -104,7 +105,7 @@ def support_patch(
     ).all(axis=1)
     patch = pts[keep]
     if patch.size == 0:
-        return patch.reshape(0, 3)
+        return np.zeros((0, 3))
     _, first = np.unique(np.floor(patch / spacing).astype(np.int64), axis=0, return_index=True)
     return np.asarray(patch[np.sort(first)])
 

@@ -365,7 +365,9 @@ class ExperimentConfig:
     sensor_model: str = "calibrate"
 
 
-def record_training(config: ExperimentConfig, log: Callable[[str], None] = print) -> list[dict]:
+def record_training(
+    config: ExperimentConfig, log: Callable[[str], None] = print
+) -> list[dict[str, Any]]:
     """Record the taught grasps into work_dir/demos (one process each)."""
     demo_dir = config.work_dir / "demos"
     demo_dir.mkdir(parents=True, exist_ok=True)
@@ -411,7 +413,7 @@ def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = pri
 
 
 def learn_models(
-    config: ExperimentConfig, records: Sequence[dict], log: Callable[[str], None] = print
+    config: ExperimentConfig, records: Sequence[dict[str, Any]], log: Callable[[str], None] = print
 ) -> dict[str, str]:
     """The model sets from the recorded demonstrations -> {set name: model path}."""
     from rpgrip.planner.demonstration import Demonstration
@@ -442,7 +444,7 @@ def learn_models(
 
 def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[TrialSpec]:
     snap_dir = config.work_dir / "snapshots" / "trials"
-    specs = []
+    specs: list[TrialSpec] = []
     sensor = sensor_model_path(config)
     for i, obj in enumerate(config.objects):
         for pose in range(config.poses):
@@ -500,7 +502,8 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
                             message=str(r["crashed"])).to_dict()  # fmt: skip
         results.append(r)
     grasp_names = [f"grasp{n}" for n in config.grasps]
-    report = {
+    summary = summarise(results, config.models, grasp_names)
+    report: dict[str, Any] = {
         "bench": "grasp",
         "objects": [o.label for o in config.objects],
         "poses": config.poses,
@@ -512,7 +515,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "demonstrations": list(records),
         "model_files": model_paths,
         "grasp_names": grasp_names,
-        "summary": summarise(results, config.models, grasp_names),
+        "summary": summary,
         "trials": results,
         "seconds": {
             "record": round(t_record, 1),
@@ -522,7 +525,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         },
     }
     write_json_atomic(config.work_dir / "report.json", report)
-    plot_summary(report["summary"], grasp_names, config.work_dir / "success.png")
+    plot_summary(summary, grasp_names, config.work_dir / "success.png")
     return report
 
 

@@ -164,7 +164,7 @@ def record_demonstration(
     cloud, view_of_point, cameras = turntable_cloud(sim, name, views)
     rec.cloud_points = int(cloud.shape[0])
     gripper.open(timeout=5.0)
-    sim.turn_rp_joints_by_hand(np.radians(taught.rp_deg))
+    sim.turn_rp_joints_by_hand([float(np.radians(a)) for a in taught.rp_deg])
     h_c_open = gripper.joint_state().h_c
     arm.set_hand(h_c_open)
     grasp_pose = taught.palm_pose(sim.object_pose(name), float(sim.object_aabb(name)[1][2]))
