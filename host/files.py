@@ -5,8 +5,12 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from rpgrip.host.errors import RpgripError
 
@@ -51,3 +55,53 @@ def read_json(path: str | Path, kind: str, version: int) -> dict[str, Any]:
             f"{p}: '{kind}' version {data.get('version')!r}, this SDK reads version {version}"
         )
     return data
+
+
+def write_npz_atomic(path: str | Path, meta: dict[str, Any], arrays: Mapping[str, Any]) -> Path:
+    """One compressed .npz of `arrays` with the JSON `meta` inside (no pickles),
+    written next to `path`, fsynced and renamed over it (as `write_json_atomic`).
+    OSError and a non-JSON-safe `meta` (ValueError, TypeError) propagate."""
+    out = Path(path)
+    text = json.dumps(meta, sort_keys=True, allow_nan=False)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            payload: dict[str, Any] = {"meta": np.array(text), **arrays}
+            np.savez_compressed(f, **payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
+def read_npz(
+    path: str | Path, kind: str, versions: Sequence[int], what: str, hint: str = ""
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(meta, arrays) of a file written by `write_npz_atomic` for `kind` at one of
+    `versions`; FileFormatError (saying `what` the file should be, and `hint` on a
+    version it cannot read) for a missing, corrupt, other-kind or other-version file."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise FileFormatError(f"{p}: no such {what} file") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+        raise FileFormatError(f"{p}: not a readable {what} file ({e})") from e
+    try:
+        meta = json.loads(str(data.pop("meta")))
+    except (KeyError, ValueError) as e:
+        raise FileFormatError(f"{p}: no readable metadata ({e})") from e
+    if not isinstance(meta, dict) or meta.get("kind") != kind:
+        got = meta.get("kind") if isinstance(meta, dict) else type(meta).__name__
+        raise FileFormatError(f"{p}: expected a {kind!r} file, found {got!r}")
+    if meta.get("version") not in versions:
+        raise FileFormatError(
+            f"{p}: {what} format version {meta.get('version')!r}, this rpgrip reads "
+            f"version {', '.join(map(str, versions))}" + (f": {hint}" if hint else "")
+        )
+    return meta, data

@@ -16,10 +16,6 @@ or other-gripper file raises `DemonstrationFileError` (or its subclass
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
 from rpgrip.host.spec import DEFAULT_SPEC, N_JOINTS
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.errors import PlannerError
@@ -153,34 +150,13 @@ class Demonstration:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically to `path` (.npz)."""
-        out = Path(path)
-        meta = json.dumps(self.metadata(), sort_keys=True, allow_nan=False)
+        arrays: dict[str, Any] = {"cloud": self.cloud, "h_w": self.h_w, "h_c": self.h_c}
+        if self.views is not None and self.cameras is not None:
+            arrays.update(views=self.views, cameras=self.cameras)
         try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+            return write_npz_atomic(path, self.metadata(), arrays)
         except OSError as e:
-            raise DemonstrationFileError(f"cannot write demonstration {out}: {e}") from e
-        try:
-            with os.fdopen(fd, "wb") as f:
-                arrays: dict[str, Any] = {
-                    "meta": np.array(meta),
-                    "cloud": self.cloud,
-                    "h_w": self.h_w,
-                    "h_c": self.h_c,
-                }
-                if self.views is not None and self.cameras is not None:
-                    arrays.update(views=self.views, cameras=self.cameras)
-                np.savez_compressed(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, out)
-        except OSError as e:
-            Path(tmp).unlink(missing_ok=True)
-            raise DemonstrationFileError(f"cannot write demonstration {out}: {e}") from e
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return out
+            raise DemonstrationFileError(f"cannot write demonstration {path}: {e}") from e
 
     @classmethod
     def load(cls, path: str | Path, *, gripper: str | None = DEFAULT_SPEC.name) -> Demonstration:
@@ -188,27 +164,10 @@ class Demonstration:
         recorded with (None: any)."""
         p = Path(path)
         try:
-            with np.load(p, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise DemonstrationFileError(f"{p}: no such demonstration file") from None
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-            raise DemonstrationFileError(f"{p}: not a readable demonstration file ({e})") from e
-        try:
-            meta = json.loads(str(data["meta"]))
-        except (KeyError, ValueError) as e:
-            raise DemonstrationFileError(f"{p}: no readable metadata ({e})") from e
-        if not isinstance(meta, dict) or meta.get("kind") != DEMONSTRATION_KIND:
-            got = meta.get("kind") if isinstance(meta, dict) else type(meta).__name__
-            raise DemonstrationFileError(
-                f"{p}: expected a {DEMONSTRATION_KIND!r} file, found {got!r}"
-            )
-        if meta.get("version") not in READABLE_VERSIONS:
-            raise DemonstrationFileError(
-                f"{p}: demonstration format version {meta.get('version')!r}, this rpgrip "
-                f"reads versions {', '.join(map(str, READABLE_VERSIONS))}: record the "
-                "demonstration again"
-            )
+            meta, data = read_npz(p, DEMONSTRATION_KIND, READABLE_VERSIONS, "demonstration",
+                                  "record the demonstration again")  # fmt: skip
+        except FileFormatError as e:
+            raise DemonstrationFileError(str(e)) from e
         if gripper is not None and meta.get("gripper") != gripper:
             raise GripperMismatchError(
                 f"{p}: recorded with gripper {meta.get('gripper')!r}, not {gripper!r}"

@@ -16,11 +16,7 @@ other-gripper file raises `ModelFileError` (`ModelGripperMismatchError`).
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
 from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_JOINTS, N_RP, GripperSpec
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
@@ -126,29 +123,12 @@ class GraspModel:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically to `path` (.npz): temp file, fsync, rename."""
-        out = Path(path)
         try:
-            meta = json.dumps(self.metadata(), sort_keys=True, allow_nan=False)
+            return write_npz_atomic(path, self.metadata(), self.arrays())
         except (TypeError, ValueError) as e:
             raise ModelError(f"the model's metadata is not JSON-safe: {e}") from e
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
         except OSError as e:
-            raise ModelFileError(f"cannot write grasp model {out}: {e}") from e
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, meta=np.array(meta), **self.arrays())  # type: ignore[arg-type]
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, out)
-        except OSError as e:
-            Path(tmp).unlink(missing_ok=True)
-            raise ModelFileError(f"cannot write grasp model {out}: {e}") from e
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return out
+            raise ModelFileError(f"cannot write grasp model {path}: {e}") from e
 
     @classmethod
     def load(cls, path: str | Path, *, gripper: str | None = DEFAULT_SPEC.name) -> GraspModel:
@@ -156,24 +136,10 @@ class GraspModel:
         learned for (None: any)."""
         p = Path(path)
         try:
-            with np.load(p, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise ModelFileError(f"{p}: no such grasp-model file") from None
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-            raise ModelFileError(f"{p}: not a readable grasp-model file ({e})") from e
-        try:
-            meta = json.loads(str(data["meta"]))
-        except (KeyError, ValueError) as e:
-            raise ModelFileError(f"{p}: no readable metadata ({e})") from e
-        if not isinstance(meta, dict) or meta.get("kind") != MODEL_KIND:
-            got = meta.get("kind") if isinstance(meta, dict) else type(meta).__name__
-            raise ModelFileError(f"{p}: expected a {MODEL_KIND!r} file, found {got!r}")
-        if meta.get("version") != MODEL_VERSION:
-            raise ModelFileError(
-                f"{p}: grasp-model format version {meta.get('version')!r}, this rpgrip reads "
-                f"version {MODEL_VERSION}: learn the model again (rpgrip learn)"
-            )
+            meta, data = read_npz(p, MODEL_KIND, (MODEL_VERSION,), "grasp-model",
+                                  "learn the model again (rpgrip learn)")  # fmt: skip
+        except FileFormatError as e:
+            raise ModelFileError(str(e)) from e
         if gripper is not None and meta.get("gripper") != gripper:
             raise ModelGripperMismatchError(
                 f"{p}: learned for gripper {meta.get('gripper')!r}, not {gripper!r}"
