@@ -23,6 +23,7 @@ while teaching.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -31,7 +32,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -74,10 +75,26 @@ class TrialSpec:
     sensor_model: str | None = None  # JSON path; None: the nominal model
 
 
-def _sensor_model(path: str | None) -> Any:
+@contextlib.contextmanager
+def connect_host(sim: Any, sensor_model: str | None) -> Iterator[tuple[Any, Any]]:
+    """The host side on a running simulator, as on the cell: an `Arm` (with the
+    scene's obstacles) over the arm endpoint and a `Gripper` over the two ports,
+    with the sensor model from `sensor_model` (a JSON path; None: nominal)."""
+    from rpgrip.host.arm_driver import SimArmDriver
+    from rpgrip.host.gripper import Gripper
+    from rpgrip.host.motion import Arm
     from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.sim.scenes import get_scene, scene_obstacles
 
-    return SensorModel.nominal() if path is None else SensorModel.load(path)
+    model = SensorModel.nominal() if sensor_model is None else SensorModel.load(sensor_model)
+    ends = sim.endpoints
+    with (
+        SimArmDriver(ends.arm_endpoint) as driver,
+        Gripper(ends.sensor_port, ends.servo_port, sensor_model=model,
+                bus_latency_ms=BUS_LATENCY_MS) as gripper,
+    ):  # fmt: skip
+        obstacles = scene_obstacles(get_scene(sim.options.scene).elements)
+        yield Arm(driver, obstacles=obstacles), gripper
 
 
 @dataclass
@@ -127,10 +144,8 @@ class _Stages:
 
 def run_trial(spec: TrialSpec) -> TrialResult:
     """One trial, in this process (the worker's entry point)."""
-    from rpgrip.host.arm_driver import SimArmDriver
     from rpgrip.host.errors import RpgripError
-    from rpgrip.host.gripper import Gripper
-    from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
+    from rpgrip.host.motion import ExecutionFailed, PlanningFailed
     from rpgrip.planner.errors import PlannerError
     from rpgrip.planner.execution import (
         CAPTURE_Q,
@@ -145,7 +160,6 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from rpgrip.planner.reconfiguration import ReconfigurationError
     from rpgrip.planner.reconfigure import reconfigure
     from rpgrip.sim.judge import lift_and_hold
-    from rpgrip.sim.scenes import get_scene, scene_obstacles
     from rpgrip.sim.simulator import SimOptions, Simulator
 
     res = TrialResult(spec.object_label, spec.pose, spec.seed, spec.model_set)
@@ -161,17 +175,10 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         )  # fmt: skip
         sim.start()
     try:
-        ends = sim.endpoints
         name = sim.object_names()[0]
         snap = Path(spec.snapshot_dir) if spec.snapshot_dir else None
         tag = f"{spec.object_label}_p{spec.pose}_{spec.model_set}"
-        with (
-            SimArmDriver(ends.arm_endpoint) as driver,
-            Gripper(ends.sensor_port, ends.servo_port,
-                    sensor_model=_sensor_model(spec.sensor_model),
-                    bus_latency_ms=BUS_LATENCY_MS) as gripper,
-        ):  # fmt: skip
-            arm = Arm(driver, obstacles=scene_obstacles(get_scene("grasp").elements))
+        with connect_host(sim, spec.sensor_model) as (arm, gripper):
             try:
                 with stage("capture"):
                     arm.move_to(np.asarray(CAPTURE_Q))
@@ -245,11 +252,7 @@ class RecordSpec:
 
 def run_record(spec: RecordSpec) -> dict[str, Any]:
     """Record one taught grasp, in this process (the worker's entry point)."""
-    from rpgrip.host.arm_driver import SimArmDriver
-    from rpgrip.host.gripper import Gripper
-    from rpgrip.host.motion import Arm
     from rpgrip.sim.objects import object_set
-    from rpgrip.sim.scenes import get_scene, scene_obstacles
     from rpgrip.sim.simulator import SimOptions, Simulator
     from rpgrip.sim.teaching import record_demonstration, taught_grasps
 
@@ -259,18 +262,10 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
         raise KeyError(f"training object {taught.object!r} is not in objects_train.txt")
     options = SimOptions(scene="train", objects=objects, seed=spec.seed,
                          device_seed=spec.device_seed, firmware=spec.firmware)  # fmt: skip
-    with Simulator(options) as sim:
-        ends = sim.endpoints
-        with (
-            SimArmDriver(ends.arm_endpoint) as driver,
-            Gripper(ends.sensor_port, ends.servo_port,
-                    sensor_model=_sensor_model(spec.sensor_model),
-                    bus_latency_ms=BUS_LATENCY_MS) as gripper,
-        ):  # fmt: skip
-            arm = Arm(driver, obstacles=scene_obstacles(get_scene("train").elements))
-            _, rec = record_demonstration(
-                sim, arm, gripper, taught, spec.out, snapshots=spec.snapshot_dir
-            )
+    with Simulator(options) as sim, connect_host(sim, spec.sensor_model) as (arm, gripper):
+        _, rec = record_demonstration(
+            sim, arm, gripper, taught, spec.out, snapshots=spec.snapshot_dir
+        )
     return rec.to_dict()
 
 
