@@ -123,23 +123,14 @@ class TrialResult:
         return asdict(self)
 
 
-class _Stages:
-    """Wall seconds per named stage of a trial."""
-
-    def __init__(self, out: dict[str, float]) -> None:
-        self.out = out
-
-    def __call__(self, name: str) -> Any:
-        out = self.out
-
-        class _Timer:
-            def __enter__(self) -> None:
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc: object) -> None:
-                out[name] = round(out.get(name, 0.0) + time.perf_counter() - self.t0, 3)
-
-        return _Timer()
+@contextlib.contextmanager
+def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
+    """Add the wall time of the block to seconds[name]."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[name] = round(seconds.get(name, 0.0) + time.perf_counter() - t0, 3)
 
 
 def run_trial(spec: TrialSpec) -> TrialResult:
@@ -163,7 +154,10 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from rpgrip.sim.simulator import SimOptions, Simulator
 
     res = TrialResult(spec.object_label, spec.pose, spec.seed, spec.model_set)
-    stage = _Stages(res.seconds)
+
+    def stage(name: str) -> contextlib.AbstractContextManager[None]:
+        return _timed(res.seconds, name)
+
     obj = parse_object_line(spec.object_line)
     assert obj is not None
     t_all = time.perf_counter()
@@ -203,7 +197,12 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                 if np.degrees(np.abs(chosen.h_c[:2] - rp_now)).max() > RP_TOLERANCE_DEG:
                     with stage("reconfigure"):
                         res.reconfigured = True
-                        reconfigure(arm, gripper, chosen.h_c[:2])
+                        try:
+                            reconfigure(arm, gripper, chosen.h_c[:2])
+                        except (ReconfigurationError, PlanningFailed, ExecutionFailed) as exc:
+                            raise GraspExecutionError(
+                                f"{type(exc).__name__}: {exc}", "reconfiguration failed"
+                            ) from exc
                 start = sim.object_centre(name)
                 with stage("approach_grip"):
                     approach_and_grip(arm, gripper, reach.pose, chosen.h_c, chosen.motor)
@@ -224,9 +223,8 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                 res.reason, res.message = "no feasible grasp", str(exc)
             except GraspExecutionError as exc:
                 res.reason, res.message = exc.stage, str(exc)
-            except (ReconfigurationError, PlanningFailed, ExecutionFailed) as exc:
-                # (the approach wraps its own planning errors: these are the push's)
-                res.reason, res.message = "reconfiguration failed", f"{type(exc).__name__}: {exc}"
+            except (PlanningFailed, ExecutionFailed) as exc:  # the move to the capture pose
+                res.reason, res.message = "arm motion failed", f"{type(exc).__name__}: {exc}"
             except PlannerError as exc:
                 res.reason, res.message = "planning failed", f"{type(exc).__name__}: {exc}"
             except RpgripError as exc:
