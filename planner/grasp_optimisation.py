@@ -521,31 +521,3 @@ def generate_grasps(
             "collisions): move the object into the arm's workspace or add grasps"
         )
     return out
-
-
-def arm_feasibility(
-    arm: object,
-    checker: object | None = None,
-    *,
-    h_c: ArrayLike | None = None,
-    restarts: int = 5,
-    iters: int = 100,
-) -> Callable[[FloatArray], bool]:
-    """A feasibility filter (h_w) -> bool: the arm (`host.arm_model.ArmModel`) has an
-    IK solution for the palm (grasp_frame) at h_w within its limits, collision-free
-    for `checker` (`host.collision.CollisionChecker`, the cell's obstacles) if given."""
-    from rpgrip.host.arm_model import IKFailed
-    from rpgrip.host.spec import GRASP_FRAME
-
-    accept = getattr(checker, "is_valid", None) if checker is not None else None
-
-    def feasible(h_w: FloatArray) -> bool:
-        try:
-            arm.ik(  # type: ignore[attr-defined]
-                h_w, frame=GRASP_FRAME, h_c=h_c, restarts=restarts, iters=iters, accept=accept
-            )
-        except IKFailed:
-            return False
-        return True
-
-    return feasible

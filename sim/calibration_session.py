@@ -54,15 +54,12 @@ from rpgrip.host.spec import (
 )
 from rpgrip.sim.objects import ObjectSpec, box, cylinder
 from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
+from rpgrip.sim.teaching import FINGER_LENGTH, PINCH_CENTRE, TIP_CLEARANCE
 
 SCENE = "workcell"  # table, fixture, cage, camera stand; the objects come one at a time
 MAX_SAMPLE_AGE = 0.1  # s: an older sensor sample is not synchronised with the trackers
 MAX_FIT_SAMPLES = 400  # eq. 2's cost grows with N; 400 spread over the grips are plenty
-BUS_LATENCY_MS = 50.0  # a timeout, not a delay: the emulated bus shares the cores
-FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)
-TIP_CLEARANCE = 0.006  # m, open fingertips above the table at the lowest
 HOVER = 0.03  # m above the object's top the open fingertips wait
-PINCH_CENTRE = 0.0095  # m on palm +x: the middle of the parallel pinch's gap (RP 60/60)
 TRACKED_LINKS: tuple[tuple[int, int], ...] = tuple(
     (f, k) for f in range(N_FINGERS) for k in range(N_FLEXION + 1)
 )
@@ -367,7 +364,7 @@ def record_calibration(
     from rpgrip.host.gripper import Gripper
     from rpgrip.host.motion import Arm
     from rpgrip.sim.scenes import get_scene, scene_obstacles
-    from rpgrip.sim.simulator import SimOptions, Simulator
+    from rpgrip.sim.simulator import HOST_BUS_LATENCY_MS, SimOptions, Simulator
     from rpgrip.sim.tracker import Tracker
 
     plan = list(grips) if grips is not None else calibration_grips(
@@ -390,7 +387,7 @@ def record_calibration(
         with (
             SimArmDriver(ends.arm_endpoint) as driver,
             Gripper(ends.sensor_port, ends.servo_port, sensor_model=SensorModel.nominal(),
-                    bus_latency_ms=BUS_LATENCY_MS, max_sample_age=0.3) as gripper,
+                    bus_latency_ms=HOST_BUS_LATENCY_MS, max_sample_age=0.3) as gripper,
         ):  # fmt: skip
             arm = Arm(driver, obstacles=scene_obstacles(get_scene(SCENE).elements))
             session = _Session(sim, gripper, arm, tracker, rec, sample_period,

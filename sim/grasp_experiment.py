@@ -50,9 +50,6 @@ TRIAL_TIMEOUT = 420.0  # s wall, per trial process
 RECORD_TIMEOUT = 240.0
 CALIBRATE_TIMEOUT = 900.0
 PUSHED_ON_APPROACH = 0.02  # m: an object moved this much before the grip was hit
-BUS_LATENCY_MS = (
-    50.0  # a timeout, not a delay: the emulated bus shares 2 cores with physics and planner
-)
 
 
 # --- jobs ------------------------------------------------------------------------------
@@ -85,13 +82,14 @@ def connect_host(sim: Any, sensor_model: str | None) -> Iterator[tuple[Any, Any]
     from rpgrip.host.motion import Arm
     from rpgrip.host.sensor_model import SensorModel
     from rpgrip.sim.scenes import get_scene, scene_obstacles
+    from rpgrip.sim.simulator import HOST_BUS_LATENCY_MS
 
     model = SensorModel.nominal() if sensor_model is None else SensorModel.load(sensor_model)
     ends = sim.endpoints
     with (
         SimArmDriver(ends.arm_endpoint) as driver,
         Gripper(ends.sensor_port, ends.servo_port, sensor_model=model,
-                bus_latency_ms=BUS_LATENCY_MS) as gripper,
+                bus_latency_ms=HOST_BUS_LATENCY_MS) as gripper,
     ):  # fmt: skip
         obstacles = scene_obstacles(get_scene(sim.options.scene).elements)
         yield Arm(driver, obstacles=obstacles), gripper

@@ -33,18 +33,15 @@ class HoldOutcome:
     heights: list[float] = field(default_factory=list)
 
 
-def lift_and_hold(
-    sim: Simulator, arm: Arm, gripper: Gripper, object_name: str, height: float = LIFT_HEIGHT
-) -> HoldOutcome:
-    """Lift with the host SDK, hold, and judge by the object's true height."""
+def judge_hold(sim: Simulator, object_name: str, start: np.ndarray) -> HoldOutcome:
+    """Sample the object's true rise above `start` (its centre before the lift)
+    HOLD_SAMPLES times over HOLD s of sim time, while the caller holds it up."""
     assert sim.loop is not None
-    start = sim.object_centre(object_name)
     out = HoldOutcome()
-    with lifted(arm, gripper, height):
-        t0 = sim.loop.sim_time
-        for k in range(1, HOLD_SAMPLES + 1):
-            sim.loop.wait_until(t0 + HOLD * k / HOLD_SAMPLES, timeout=30.0)
-            out.heights.append(float(sim.object_centre(object_name)[2] - start[2]))
+    t0 = sim.loop.sim_time
+    for k in range(1, HOLD_SAMPLES + 1):
+        sim.loop.wait_until(t0 + HOLD * k / HOLD_SAMPLES, timeout=30.0)
+        out.heights.append(float(sim.object_centre(object_name)[2] - start[2]))
     out.lifted = out.heights[-1]
     out.min_height_during_hold = float(np.min(out.heights))
     out.success = out.min_height_during_hold >= LIFT - TOLERANCE
@@ -55,3 +52,12 @@ def lift_and_hold(
     else:
         out.reason = "slipped"
     return out
+
+
+def lift_and_hold(
+    sim: Simulator, arm: Arm, gripper: Gripper, object_name: str, height: float = LIFT_HEIGHT
+) -> HoldOutcome:
+    """Lift with the host SDK, hold, and judge by the object's true height."""
+    start = sim.object_centre(object_name)
+    with lifted(arm, gripper, height):
+        return judge_hold(sim, object_name, start)

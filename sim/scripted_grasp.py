@@ -17,11 +17,10 @@ import pybullet as p
 
 from rpgrip.host.arm_driver import ArmDriver
 from rpgrip.host.gripper import Gripper
+from rpgrip.sim.judge import HOLD, judge_hold
 from rpgrip.sim.simulator import Simulator, arm_joint_indices
 
 PALM_DOWN = p.getQuaternionFromEuler([np.pi, 0.0, 0.0])
-LIFT = 0.10  # m, what counts as lifted
-HOLD = 2.0  # s of sim time
 
 
 @dataclass
@@ -93,16 +92,11 @@ def top_grasp(
         return trial
     with gripper.holding():
         move(arm, palm_ik(sim, [x, y, palm_height + 0.12]), 2.0)
-        assert sim.loop is not None
-        t0 = sim.loop.sim_time
-        heights = []
-        for k in range(1, 9):
-            sim.loop.wait_until(t0 + HOLD * k / 8, timeout=10.0)
-            heights.append(float(sim.object_centre(object_name)[2] - start[2]))
-    trial.lifted = heights[-1]
-    trial.min_height_during_hold = min(heights)
-    trial.success = trial.min_height_during_hold >= LIFT - 0.005
-    trial.reason = "held" if trial.success else "slipped or dropped during the hold"
+        outcome = judge_hold(sim, object_name, start)
+    trial.lifted = outcome.lifted
+    trial.min_height_during_hold = outcome.min_height_during_hold
+    trial.success = outcome.success
+    trial.reason = outcome.reason
     log(f"lifted {trial.lifted * 100:.1f} cm, lowest during the {HOLD:.0f} s hold "
         f"{trial.min_height_during_hold * 100:.1f} cm: {trial.reason}")  # fmt: skip
     return trial

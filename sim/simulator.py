@@ -50,6 +50,10 @@ TIME_STEP = 1.0 / 1000.0  # the tendon model's stability limit (gripper_physics.
 SERVO_TABLES = {"XM430-W350": XM430_W350, "XM540-W270": XM540_W270}
 # Arm joints with the gripper pointing down over the workspace, clear of the cage.
 HOME_Q = (0.0, 0.45, 0.0, -1.65, 0.0, 1.05, 0.0)
+# The servo-bus answer latency a host on this simulator should allow (Gripper's
+# bus_latency_ms): a timeout, not a delay; the emulated bus shares the cores with
+# the physics, the planner and other trials.
+HOST_BUS_LATENCY_MS = 50.0
 
 
 @dataclass(frozen=True)

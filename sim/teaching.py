@@ -51,6 +51,7 @@ from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
+FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
 TIP_CLEARANCE = 0.006  # m, open fingertips above the table at the lowest (the planner keeps 5 mm)
 
 
@@ -101,7 +102,7 @@ class TaughtGrasp:
             * Rotation.from_euler("z", self.yaw_deg, degrees=True)
             * Rotation.from_euler("x", 180.0, degrees=True)
         ).as_matrix()
-        palm[:3, 3] = (xy[0], xy[1], tips + sum(DEFAULT_SPEC.link_lengths))
+        palm[:3, 3] = (xy[0], xy[1], tips + FINGER_LENGTH)
         return palm
 
 
@@ -170,10 +171,6 @@ def record_demonstration(
     grasp_pose = taught.palm_pose(sim.object_pose(name), float(sim.object_aabb(name)[1][2]))
     log(f"{taught.name}: {taught.description}")
     arm.approach(grasp_pose, PREGRASP_OFFSET)
-    log(
-        f"   palm target {grasp_pose[:3, 3].round(3)}, at {sim.palm_pose()[:3, 3].round(3)}, "
-        f"object {sim.object_centre(name).round(3)} top {sim.object_aabb(name)[1][2]:.3f}"
-    )
     if snapshots is not None:
         sim.snapshot_object(Path(snapshots) / f"{taught.name}_before.png", name)
     command = grip_command(gripper, taught.effort, taught.travel)
@@ -182,7 +179,6 @@ def record_demonstration(
     state = gripper.joint_state()
     truth = sim.true_joint_angles()
     rec.h_c_error_deg = float(np.degrees(np.abs(state.h_c - truth).max()))
-    log(f"   h_c est {np.degrees(state.h_c).round(0)}\n   truth   {np.degrees(truth).round(0)}")
     h_w = arm.model.frame_pose(GRASP_FRAME, arm.q, state.h_c)
     rec.h_w_error_mm = float(np.linalg.norm(h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
     demo = Demonstration(
