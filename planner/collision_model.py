@@ -14,9 +14,18 @@ nothing about what lies far behind it). Per link i,
 over the hand's surface sample points against the cloud (one KD-tree query for
 all points of all grasps), equivalent in spirit to the paper's sum over cloud
 points against link volumes.
+
+A support plane (the table the object stands on) can be added: a hand point
+below it has depth (p0 - x) . n, with no distance cut-off, penalised with
+plane_beta instead of beta. Why: as cloud points
+the table only stopped a finger within max_distance of its surface, so the
+optimiser pushed grasps 2 cm through it, where nothing counted any more, and
+the arm could then not reach them.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,6 +40,9 @@ FloatArray = NDArray[np.float64]
 DEFAULT_BETA = 100.0  # 1/m
 DEFAULT_GAMMA = 1.0
 DEFAULT_MAX_DISTANCE = 0.02  # m
+# The support plane is solid, not a guess from one view: ten times as stiff
+# (1 mm costs as much as 1 cm behind the seen surface).
+DEFAULT_PLANE_BETA = 1000.0  # 1/m
 DEFAULT_GRID_CELL = 0.003  # m, cell of the nearest-point grid of `depths_fast`
 _BLOCK_POINTS = 32768  # hand points per block in `link_penalties_fast`
 
@@ -53,6 +65,8 @@ class SoftCollisionModel:
         beta: float = DEFAULT_BETA,
         gamma: float = DEFAULT_GAMMA,
         max_distance: float = DEFAULT_MAX_DISTANCE,
+        plane: tuple[ArrayLike, ArrayLike] | None = None,
+        plane_beta: float = DEFAULT_PLANE_BETA,
     ) -> None:
         p = np.asarray(points, dtype=np.float64)
         nrm = np.asarray(normals, dtype=np.float64)
@@ -64,12 +78,21 @@ class SoftCollisionModel:
             )
         if not (np.isfinite(p).all() and np.isfinite(nrm).all()):
             raise CollisionModelError("points and normals must be finite")
-        for name, v in (("beta", beta), ("gamma", gamma), ("max_distance", max_distance)):
+        for name, v in (("beta", beta), ("gamma", gamma), ("max_distance", max_distance),
+                        ("plane_beta", plane_beta)):  # fmt: skip
             if not (v > 0 and np.isfinite(v)):
                 raise CollisionModelError(f"{name} must be positive and finite, got {v}")
         self.points = p
         self.normals = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self.beta, self.gamma, self.max_distance = float(beta), float(gamma), float(max_distance)
+        self.plane: tuple[FloatArray, FloatArray] | None = None
+        self.plane_beta = float(plane_beta)
+        if plane is not None:
+            p0, n0 = (np.asarray(v, dtype=np.float64).reshape(3) for v in plane)
+            norm = float(np.linalg.norm(n0))
+            if not (np.isfinite(p0).all() and np.isfinite(n0).all() and norm > 0):
+                raise CollisionModelError(f"the support plane must be finite, got {plane!r}")
+            self.plane = (p0, n0 / norm)
         self._tree = cKDTree(p)
         self.grid_cell = DEFAULT_GRID_CELL
         self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None
@@ -80,7 +103,7 @@ class SoftCollisionModel:
         ) = None
 
     @classmethod
-    def from_features(cls, features: SurfaceFeatures, **kwargs: float) -> SoftCollisionModel:
+    def from_features(cls, features: SurfaceFeatures, **kwargs: Any) -> SoftCollisionModel:
         return cls(features.p, features.normals, **kwargs)
 
     def depths(self, x: ArrayLike) -> FloatArray:
@@ -150,9 +173,19 @@ class SoftCollisionModel:
         out = np.where(near, np.maximum(depth, 0.0), 0.0)
         return out.reshape(xa.shape[:-1])
 
+    def plane_depths(self, x: ArrayLike) -> FloatArray:
+        """Depths (...,) of points x (..., 3) below the support plane (0 without one)."""
+        xa = np.asarray(x, dtype=np.float64)
+        if self.plane is None:
+            return np.zeros(xa.shape[:-1])
+        p0, n0 = self.plane
+        return np.asarray(np.maximum(0.0, (p0 - xa) @ n0))
+
     def point_penalties(self, x: ArrayLike) -> FloatArray:
-        """exp(beta depth) - 1 per point (...,)."""
-        return np.asarray(np.expm1(self.beta * self.depths(x)))
+        """exp(beta depth) - 1 per point (...,), the cloud's and the plane's."""
+        return np.asarray(
+            np.expm1(self.beta * self.depths(x)) + np.expm1(self.plane_beta * self.plane_depths(x))
+        )
 
     def link_penalties(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:
         """W_i per link: world link poses (..., L, 4, 4) -> (..., L)."""
@@ -212,9 +245,13 @@ class SoftCollisionModel:
             tl = flat[:, li]
             cw = np.einsum("bij,j->bi", tl[:, :3, :3], c) + tl[:, :3, 3]
             cell = np.floor((cw - lo) / h).astype(np.intp)
-            rows = np.flatnonzero(((cell >= 0) & (cell < shape)).all(axis=1))
-            cc = cell[rows]
-            rows = rows[lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance]
+            inside = ((cell >= 0) & (cell < shape)).all(axis=1)
+            cc = np.clip(cell, 0, shape - 1)
+            near = inside & (lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance)
+            below = np.zeros_like(near)
+            if self.plane is not None:
+                below = (cw - self.plane[0]) @ self.plane[1] < rad
+            rows = np.flatnonzero(near | below)
             if not rows.size:
                 continue
             # In blocks of ~32k points: the temporaries stay in cache (2x faster
@@ -224,7 +261,10 @@ class SoftCollisionModel:
                 sel = tl[rows[s : s + step]]
                 # (rows, P, 3), contiguous: x = R p + t for every point p of the link.
                 x = np.matmul(pts[None], np.swapaxes(sel[:, :3, :3], 1, 2)) + sel[:, None, :3, 3]
-                out[rows[s : s + step], li] = np.expm1(self.beta * self.depths_fast(x)).sum(axis=1)
+                pen = np.expm1(self.beta * self.depths_fast(x))
+                if self.plane is not None:
+                    pen += np.expm1(self.plane_beta * self.plane_depths(x))
+                out[rows[s : s + step], li] = pen.sum(axis=1)
         return out.reshape(t.shape[:-2])
 
     def log_likelihood(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:

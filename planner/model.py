@@ -392,10 +392,16 @@ def plan_grasps(
     if support is not None:
         # The surface the object stands on joins the soft collision term (eq. 7),
         # not the features: fingers must not go through the table, nor grasp it.
+        # Its points stop a finger near it; the plane through them (at their
+        # median height) stops one at any depth.
         pts = np.asarray(support, dtype=np.float64).reshape(-1, 3)
         up = np.broadcast_to(np.asarray(support_normal, dtype=np.float64), pts.shape)
+        plane = None
+        if pts.shape[0] and np.isfinite(pts).all():
+            n0 = up[0] / np.linalg.norm(up[0])
+            plane = (float(np.median(pts @ n0)) * n0, n0)
         settings["collision"] = SoftCollisionModel(
-            np.vstack([feats.p, pts]), np.vstack([feats.normals, up])
+            np.vstack([feats.p, pts]), np.vstack([feats.normals, up]), plane=plane
         )
     return generate_grasps(
         model.grasps,

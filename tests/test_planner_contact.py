@@ -7,7 +7,7 @@ import pytest
 from planner_objects import CAMERA, ellipsoid_cloud, pose_error, transform_features
 from scipy.spatial.transform import Rotation
 
-from rpgrip.planner.collision_model import SoftCollisionModel
+from rpgrip.planner.collision_model import CollisionModelError, SoftCollisionModel
 from rpgrip.planner.contact_model import (
     NoContactError,
     contact_masses,
@@ -124,6 +124,30 @@ def test_collision_penalty(features: SurfaceFeatures, hand: HandModel) -> None:
     assert 0 < w[2, i] < w[3, i]
     ll = col.log_likelihood(hand, hand.world_link_poses(hw, np.zeros((4, 14))))
     assert ll[0] == 0.0 and np.all(np.diff(ll[1:]) < 0)
+
+
+def test_support_plane_stops_a_finger_at_any_depth(
+    features: SurfaceFeatures, hand: HandModel
+) -> None:
+    """Cloud points stop a finger only within max_distance of them; the support
+    plane at any depth, and the fast path computes the same penalties."""
+    top = features.p[:, 2].min()  # a table just under the seen object
+    plane = ((0.0, 0.0, top), (0.0, 0.0, 1.0))
+    col = SoftCollisionModel.from_features(features, plane=plane)
+    hw = np.tile(np.eye(4), (4, 1, 1))
+    # The open hand (the palm's underside lowest) moved down through the table.
+    lowest = hand.world_points(hand.world_link_poses(np.eye(4), np.zeros(14)))[:, 2].min()
+    hw[:, 2, 3] = top - lowest + np.array([0.01, -0.002, -0.03, -0.06])
+    hw[:, 0, 3] = 0.2  # beside the object: no cloud point near
+    links = hand.world_link_poses(hw, np.zeros((4, 14)))
+    plain = col.link_penalties(hand, links).sum(axis=-1)
+    assert plain[0] == 0.0 and 0.0 < plain[1] < plain[2] < plain[3]
+    assert np.isinf(plain[3]) or plain[3] > 1e6
+    assert SoftCollisionModel.from_features(features).link_penalties(hand, links).sum() == 0.0
+    np.testing.assert_allclose(col.link_penalties_fast(hand, links).sum(axis=-1), plain,
+                               rtol=1e-9)  # fmt: skip
+    with pytest.raises(CollisionModelError):
+        SoftCollisionModel.from_features(features, plane=((0, 0, 0), (0, 0, 0)))
 
 
 def test_bad_input_typed_errors(
