@@ -10,8 +10,8 @@ equal kernel weights, no kernels wasted on unmatched curvature); then a contact
 kernel in proportion to its weight times N2(r_j | r_kernel, sigma_r); then its
 relative pose plus kernel noise (Gaussian position, vMF orientation).
 
-Everything batched: one (N, K) curvature matrix per model (in chunks), Gumbel-max
-draws, one pose composition.
+Everything batched: one (N, K) curvature matrix per model (in chunks), inverse-CDF
+kernel draws on the rows of the drawn features, one pose composition.
 """
 
 from __future__ import annotations
@@ -119,18 +119,23 @@ def _log_curvature_match(
 ) -> NDArray[np.floating[Any]]:
     """log(w_k N2(r_j | r_k)) for all features j (N,) and kernels k (K,) -> (N, K).
 
-    Expanded, |r_j - r_k|^2 = |r_j|^2 + |r_k|^2 - 2 r_j.r_k: one (N,2)x(2,K)
-    product instead of an (N,K,2) difference array. `dtype` float32 (what the
-    query sampling uses) halves the memory traffic of the (N, K) matrices, 2.5x
-    faster; its error is below 1e-4 nats for curvatures up to ~1e3 1/m, nothing
-    next to the Monte Carlo noise of the draws it steers."""
+    Expanded, |r_j - r_k|^2 = |r_j|^2 + |r_k|^2 - 2 r_j.r_k: the cross term as two
+    broadcast products (r_j1 a_k1 + r_j2 a_k2, a_k = r_k / sigma_r^2), not an
+    (N,2)x(2,K) matmul (BLAS with an inner dimension of 2: 3x slower), and no
+    (N,K,2) difference array. `dtype` float32 (what the query sampling uses)
+    halves the memory traffic of the (N, K) matrices, 2.5x faster; its error is
+    below 1e-4 nats for curvatures up to ~1e3 1/m, nothing next to the Monte Carlo
+    noise of the draws it steers."""
     d = model.density
     inv = 1.0 / d.sigma_r**2
     with np.errstate(divide="ignore"):
         col = np.log(d.weights) - 0.5 * inv * np.einsum("ij,ij->i", d.r, d.r)
     col -= np.log(2.0 * np.pi * d.sigma_r**2)
     row = -0.5 * inv * np.einsum("ij,ij->i", r, r)
-    out = r.astype(dtype) @ (d.r.T * inv).astype(dtype)
+    a = (d.r * inv).astype(dtype)  # (K, 2)
+    rr = r.astype(dtype)
+    out = np.multiply(rr[:, :1], a[None, :, 0])
+    out += rr[:, 1:2] * a[None, :, 1]
     out += row.astype(dtype)[:, None]
     out += col.astype(dtype)[None, :]
     return out
@@ -145,27 +150,44 @@ def _logsumexp_rows_inplace(a: NDArray[np.floating[Any]]) -> FloatArray:
     return np.asarray(np.asarray(mx[:, 0], dtype=np.float64) + total, dtype=np.float64)
 
 
-def _gumbel_argmax(lm: NDArray[np.floating[Any]], rng: np.random.Generator) -> NDArray[np.intp]:
-    """argmax_k (lm[i, k] + G[i, k]) per row, G = rng.gumbel(size=lm.shape): one
-    draw per row in proportion to exp(lm[i]), consuming the generator exactly as
-    `rng.gumbel` does (so plans stay what they were for a seed), but with the
-    two logs of G only where an entry can still win: G is monotone in the
-    uniform u it comes from (G = -log(-log(1 - u)), largest at the row's least u),
-    so an entry whose lm is more than G(min u) - G(u at the row's top lm) below
-    the top lm cannot win. (rng.gumbel redraws a u of exactly 0: p = 2^-53.)"""
-    u = rng.random(lm.shape)  # the doubles rng.gumbel would take
+def _row_searchsorted(
+    cum: FloatArray, rows: NDArray[np.intp], target: FloatArray
+) -> NDArray[np.intp]:
+    """Per i, the number of entries of the non-decreasing row cum[rows[i]] that are
+    <= target[i] (`np.searchsorted(cum[rows[i]], target[i], side="right")`),
+    vectorised: a binary search over all i at once, ceil(log2(K + 1)) steps."""
+    n, width = rows.shape[0], cum.shape[1]
+    lo = np.zeros(n, dtype=np.intp)
+    hi = np.full(n, width, dtype=np.intp)
+    flat = cum.reshape(-1)
+    base = rows * width
+    for _ in range(int(width).bit_length()):
+        mid = (lo + hi) >> 1
+        go = flat[base + np.minimum(mid, width - 1)] <= target
+        go &= mid < hi
+        lo = np.where(go, mid + 1, lo)
+        hi = np.where(go, hi, mid)
+    return lo
 
-    def gumbel(x: NDArray[np.floating[Any]]) -> FloatArray:
-        with np.errstate(divide="ignore"):
-            return np.asarray(-np.log(-np.log(1.0 - x)))
 
-    rows = np.arange(lm.shape[0])
-    k0 = np.argmax(lm, axis=1)
-    floor = lm[rows, k0] + gumbel(u[rows, k0]) - gumbel(u.min(axis=1))  # G falls with u
-    cand = np.nonzero(lm >= (floor - 1e-9 * (1.0 + np.abs(floor)))[:, None])  # rounding margin
-    score = np.full(lm.shape, -np.inf)
-    score[cand] = lm[cand] + gumbel(u[cand])
-    return np.asarray(np.argmax(score, axis=1), dtype=np.intp)
+def _sample_rows(
+    logits: NDArray[np.floating[Any]], rows: NDArray[np.intp], rng: np.random.Generator
+) -> NDArray[np.intp]:
+    """One column k per draw i, with probability exp(logits[rows[i], k]) / sum_k
+    (a categorical draw per row of `logits` (U, K), -inf for "never"; every row
+    needs a finite entry), by inverse CDF: per row the cumulative sums of
+    exp(logits - row max) (float64, exact per row), per draw a uniform times the
+    row total, found by a per-row binary search. The same distribution as the
+    Gumbel-max argmax over an (n, K) matrix of fresh Gumbels, with one uniform per
+    draw instead of K, and the row computed once for all draws of it."""
+    cum = np.exp(logits - logits.max(axis=1, keepdims=True))
+    np.cumsum(cum, axis=1, out=cum)
+    total = cum[:, -1]
+    # u * total may round up to total (u < 1): keep it below, so that a trailing
+    # kernel of weight 0 is never drawn.
+    top = np.nextafter(total, 0.0)[rows]
+    target = np.minimum(rng.random(rows.shape[0]) * total[rows], top)
+    return _row_searchsorted(cum, rows, target)
 
 
 @dataclass(frozen=True)
@@ -261,8 +283,10 @@ def query_density(
     prob = np.exp(logit - top)
     log_match = float(top + np.log(prob.sum()))
     j = rng.choice(nf, size=n, p=prob / prob.sum())
-    # A contact kernel per draw, conditional on the drawn feature's curvature.
-    k = _gumbel_argmax(_log_curvature_match(model, features.r[j]), rng)
+    # A contact kernel per draw, conditional on the drawn feature's curvature: the
+    # curvature match once per distinct drawn feature, then inverse-CDF draws.
+    uj, row = np.unique(j, return_inverse=True)
+    k = _sample_rows(_log_curvature_match(model, features.r[uj]), row.reshape(-1), rng)
     up = dm.p[k]
     uq = dm.q[k]
     if noise:

@@ -17,7 +17,12 @@ from rpgrip.planner.density import (
 )
 from rpgrip.planner.errors import DensityError
 from rpgrip.planner.features import SurfaceFeatures
-from rpgrip.planner.query import _gumbel_argmax, rotation_quaternions
+from rpgrip.planner.query import (
+    _log_curvature_match,
+    _row_searchsorted,
+    _sample_rows,
+    rotation_quaternions,
+)
 
 
 def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -229,14 +234,66 @@ def test_pose_density_stack_matches_the_pairwise_sum() -> None:
     assert np.isneginf(got[:50]).all()
 
 
-def test_rotation_quaternions_and_gumbel_draws_match_scipy_and_numpy() -> None:
+def test_rotation_quaternions_match_scipy() -> None:
     from scipy.spatial.transform import Rotation
 
     r = Rotation.random(2000, random_state=3)
     want = r.as_quat()
     want[want[:, 3] < 0] *= -1.0
     np.testing.assert_allclose(rotation_quaternions(r.as_matrix()), want, atol=1e-12)
-    lm = np.random.default_rng(4).normal(size=(500, 200)) * 6.0
+
+
+def test_row_searchsorted_is_numpy_searchsorted_per_row() -> None:
+    rng = np.random.default_rng(4)
+    for width in (1, 2, 7, 64, 515):
+        cum = np.cumsum(rng.random((30, width)) * (rng.random((30, width)) < 0.7), axis=1)
+        rows = rng.integers(30, size=400)
+        target = rng.uniform(-0.1, 1.1, size=400) * cum[rows, -1]
+        target[:20] = cum[rows[:20], rng.integers(width, size=20)]  # ties: side="right"
+        want = [np.searchsorted(cum[i], t, side="right") for i, t in zip(rows, target, strict=True)]
+        assert np.array_equal(_row_searchsorted(cum, rows, target), want)
+
+
+def test_sample_rows_draws_follow_the_row_probabilities() -> None:
+    rng = np.random.default_rng(4)
+    lm = rng.normal(size=(3, 40)) * 2.0
     lm[:, 7] = -np.inf  # a zero-weight kernel is never drawn
-    a = np.argmax(lm + np.random.default_rng(5).gumbel(size=lm.shape), axis=1)
-    assert np.array_equal(_gumbel_argmax(lm, np.random.default_rng(5)), a)
+    lm[:, -1] = -np.inf  # nor a trailing one (u * total rounding up)
+    lm[2, :] = -np.inf
+    lm[2, 5] = 3.0  # a row with one possible kernel
+    rows = np.repeat(np.arange(3), 200_000)
+    k = _sample_rows(lm, rows, np.random.default_rng(5))
+    for i in range(3):
+        p = np.exp(lm[i] - lm[i].max())
+        p /= p.sum()
+        got = np.bincount(k[rows == i], minlength=40) / 200_000
+        assert got[p == 0].sum() == 0
+        # Multinomial frequencies: within 5 standard deviations of p.
+        np.testing.assert_array_less(np.abs(got - p), 5.0 * np.sqrt(p * (1 - p) / 200_000) + 1e-12)
+        # And as a whole: the chi-square statistic of 38 free cells.
+        if i < 2:
+            e = p[p > 0] * 200_000
+            chi2 = (((got[p > 0] * 200_000) - e) ** 2 / e).sum()
+            assert chi2 < 75.0  # p ~ 1e-4 for 38 degrees of freedom
+
+
+def test_curvature_match_equals_the_plain_formula() -> None:
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(6)
+    k = 300
+    w = rng.random(k)
+    w[3] = 0.0
+    dens = ObjectDensity(rng.normal(size=(k, 3)), _unit(rng, k), rng.normal(size=(k, 2)) * 150.0, w)
+    r = rng.normal(size=(500, 2)) * 150.0
+    with np.errstate(divide="ignore"):
+        want = np.log(dens.weights)[None, :] + log_gaussian(
+            r[:, None, :], dens.r[None, :, :], dens.sigma_r
+        )
+    model = SimpleNamespace(density=dens)
+    got = _log_curvature_match(model, r)  # type: ignore[arg-type]
+    fin = np.isfinite(want)
+    assert np.array_equal(np.isfinite(got), fin)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-9, atol=1e-9)
+    got32 = _log_curvature_match(model, r, np.float32)  # type: ignore[arg-type]
+    np.testing.assert_allclose(got32[fin], want[fin], rtol=0, atol=2e-3)
