@@ -336,7 +336,8 @@ class ObjectDensity:
         return DensitySamples(p=p, q=q, r=r, index=np.asarray(j, dtype=np.intp))
 
 
-DEFAULT_NEAREST = 32  # kernels per query in the k-nearest pass of `PoseDensityStack`
+DEFAULT_NEAREST = 64  # kernels per query in the k-nearest pass of `PoseDensityStack`
+_SECOND_PASS = 8  # the poses it does not settle: a pass with 8x as many, then the ball
 
 
 class PoseDensityStack:
@@ -347,8 +348,11 @@ class PoseDensityStack:
     1.5x faster queries here). Exact: the k nearest kernels (arrays, no Python
     lists) give the kernel exponents directly (-0.5 * distance^2, the joint
     metric); a pose whose k-th nearest kernel is still inside the cutoff is redone
-    with a ball query (every kernel within the cutoff), as before. Poses in a
-    position cell with no kernel near are -inf without a tree query."""
+    with 8k nearest, and if the 8k-th is still inside, with a ball query (every
+    kernel within the cutoff), as before (the k-nearest passes: arrays, a tenth of
+    the ball's time per pose; k = 64 then 512 instead of 32 then the ball: the
+    contact term 1.4x faster). Poses in a position cell with no kernel near are
+    -inf without a tree query."""
 
     def __init__(self, densities: Sequence[ObjectDensity], *, nearest: int = DEFAULT_NEAREST):
         if not densities:
@@ -441,15 +445,18 @@ class PoseDensityStack:
             rows = cand[bounds[i] : bounds[i + 1]]
             tree, n2 = self._trees[i], 2 * int(self.sizes[i])
             # The fast pass drops log1p(exp(-2 kappa t)), t >= 1 - cutoff^2 / (2 kappa).
+            redo = rows
             if 2.0 * self.kappa[i] - cutoff**2 > 40.0:
-                k = min(self.nearest, n2)
-                d, idx = tree.query(x[rows], k=k, distance_upper_bound=cutoff, workers=_workers())
-                d = np.asarray(d).reshape(rows.size, k)
-                idx = np.minimum(np.asarray(idx).reshape(rows.size, k), n2)
-                out[rows] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
-                redo = rows[np.isfinite(d[:, -1])] if k < n2 else rows[:0]
-            else:
-                redo = rows
+                for k in (min(self.nearest, n2), min(_SECOND_PASS * self.nearest, n2)):
+                    d, idx = tree.query(
+                        x[redo], k=k, distance_upper_bound=cutoff, workers=_workers()
+                    )
+                    d = np.asarray(d).reshape(redo.size, k)
+                    idx = np.minimum(np.asarray(idx).reshape(redo.size, k), n2)
+                    out[redo] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
+                    redo = redo[np.isfinite(d[:, -1])] if k < n2 else redo[:0]
+                    if not redo.size:
+                        break
             if redo.size:
                 out[redo] = self._ball(int(i), x[redo], p_[redo], q_[redo], cutoff)
         return out

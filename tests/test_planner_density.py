@@ -211,12 +211,19 @@ def test_pose_density_stack_matches_the_pairwise_sum() -> None:
     give the plain sum over the kernels inside the cutoff."""
     rng = np.random.default_rng(11)
     dens = []
-    for n, spread in ((300, 0.02), (50, 0.005), (800, 0.003)):  # the last: > 32 in reach
-        q = _unit(rng, n)
+    # The last two: more than 64 and more than 512 kernels in reach (the second
+    # k-nearest pass and the ball fallback), orientations about one mean.
+    for n, spread, conc in (
+        (300, 0.02, 0),
+        (50, 0.005, 0),
+        (800, 0.003, 2000),
+        (3000, 0.001, 3000),
+    ):
+        q = _unit(rng, n) if not conc else sample_vmf4(np.tile(_unit(rng, 1), (n, 1)), conc, rng)
         w = rng.uniform(0.5, 1.5, n)
         dens.append(ObjectDensity(rng.normal(scale=spread, size=(n, 3)), q, np.zeros((n, 2)), w))
     stack = PoseDensityStack(dens)
-    which = rng.integers(3, size=600)
+    which = rng.integers(4, size=800)
     k = np.array([rng.integers(len(dens[i])) for i in which])
     p = np.array([dens[i].p[j] for i, j in zip(which, k, strict=True)])
     p += rng.normal(scale=0.006, size=p.shape)
