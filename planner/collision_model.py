@@ -32,7 +32,11 @@ DEFAULT_BETA = 100.0  # 1/m
 DEFAULT_GAMMA = 1.0
 DEFAULT_MAX_DISTANCE = 0.02  # m
 DEFAULT_GRID_CELL = 0.003  # m, cell of the nearest-point grid of `depths_fast`
-_BLOCK_POINTS = 32768  # hand points per block in `link_penalties_fast`
+_BLOCK_POINTS = 8192  # hand points per block in `link_penalties_fast`
+# KD-tree leaf size: the grids' ~10^5 nearest-point queries (one per cell) are
+# 1.3x (fine grid) to 2x (coarse) faster with leaves of 64 than of 16 (the default).
+_LEAFSIZE = 64
+_COARSE_PAD = 0.1  # m, the coarse culling grid around the cloud (the palm reaches ~0.085)
 
 
 _LinkPoints = tuple[int, FloatArray, FloatArray, float]  # link, points, centre, radius
@@ -70,11 +74,13 @@ class SoftCollisionModel:
         self.points = p
         self.normals = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         self.beta, self.gamma, self.max_distance = float(beta), float(gamma), float(max_distance)
-        self._tree = cKDTree(p)
+        self._tree = cKDTree(p, leafsize=_LEAFSIZE)
         self.grid_cell = DEFAULT_GRID_CELL
         self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None
         self._coarse_cache: tuple[FloatArray, float, FloatArray] | None = None
-        self._table_cache: tuple[FloatArray, float, NDArray[np.intp], FloatArray] | None = None
+        self._table_cache: (
+            tuple[FloatArray, float, FloatArray, NDArray[np.int32], FloatArray] | None
+        ) = None
         self._links_cache: (
             tuple[HandModel, list[tuple[int, FloatArray, FloatArray, float]]] | None
         ) = None
@@ -111,24 +117,43 @@ class SoftCollisionModel:
             self._grid_cache = (lo, h, nn)
         return self._grid_cache
 
-    def _table(self) -> tuple[FloatArray, float, NDArray[np.intp], FloatArray]:
-        """The grid of `_grid` as one flat table: per cell its nearest cloud point and
-        normal (6,), one empty layer around the grid and a last row "no point" (far
-        away, so its distance test fails). Why: one gather per hand point instead of
-        a cell check, an index lookup and two gathers."""
+    def _table(self) -> tuple[FloatArray, float, FloatArray, NDArray[np.int32], FloatArray]:
+        """The grid of `_grid` for lookups in grid units (x' = (x - lo) / h, lo the
+        corner of the grid with one empty layer around it): (lo, h, (max cell,
+        strides) (2, 3) as floats, per flat cell the row (int32) of its nearest cloud
+        point, the rows (N + 1, 6): points in grid units and normals, a last row "no
+        point" (far away, so its distance test fails)). Why: the cell table is 4
+        bytes a cell (it stays in cache) and the rows are the cloud's, not a 48-byte
+        row per cell; in grid units the hand points need no shift and scale."""
         if self._table_cache is None:
             lo, h, nn = self._grid()
             padded = np.full(np.asarray(nn.shape) + 2, -1, dtype=np.intp)
             padded[1:-1, 1:-1, 1:-1] = nn
-            rows = np.full((self.points.shape[0] + 1, 6), 0.0)
-            rows[:-1, :3], rows[:-1, 3:] = self.points, self.normals
-            rows[-1, :3] = 1e6  # "no point": never within max_distance
+            n = self.points.shape[0]
+            origin = lo - h
+            rows = np.zeros((n + 1, 6))
+            rows[:-1, :3] = (self.points - origin) * (1.0 / h)
+            rows[:-1, 3:] = self.normals
+            rows[-1, :3] = 1e9  # "no point": never within max_distance
             flat = padded.reshape(-1)
-            table = rows[np.where(flat >= 0, flat, self.points.shape[0])]
+            cell_row = np.where(flat >= 0, flat, n).astype(np.int32)
             shape = np.asarray(padded.shape, dtype=np.intp)
             strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.intp)
-            self._table_cache = (lo - h, h, np.stack([shape - 1, strides]), table)
+            idx = np.stack([shape - 1, strides]).astype(np.float64)
+            self._table_cache = (origin, h, idx, cell_row, rows)
         return self._table_cache
+
+    def _depths_grid(self, xg: FloatArray) -> FloatArray:
+        """`depths_fast` of points (M, 3) given in grid units (`_table`)."""
+        _, h, idx, cell_row, rows = self._table()
+        f = np.clip(xg, 0.0, idx[0])  # outside: the empty layer
+        np.floor(f, out=f)
+        # np.take, not fancy indexing: ~6x faster for row gathers.
+        t = np.take(rows, np.take(cell_row, (f @ idx[1]).astype(np.intp)), axis=0)
+        d = xg - t[:, :3]
+        near = np.einsum("ij,ij->i", d, d) <= (self.max_distance / h) ** 2
+        depth = np.einsum("ij,ij->i", d, t[:, 3:]) * -h
+        return np.asarray(np.where(near, np.maximum(depth, 0.0), 0.0))
 
     def depths_fast(self, x: ArrayLike) -> FloatArray:
         """`depths`, with the nearest cloud point looked up in a grid (cell
@@ -136,18 +161,9 @@ class SoftCollisionModel:
         cell's centre, at most a cell diagonal from the true nearest; the depth is
         still measured from x to c's tangent plane (on a smooth surface the two
         planes differ by ~ d^2 * curvature / 2, a few hundredths of a mm)."""
-        lo, h, idx, table = self._table()
+        origin, h = self._table()[:2]
         xa = np.asarray(x, dtype=np.float64)
-        flat = xa.reshape(-1, 3)
-        f = (flat - lo) * (1.0 / h)
-        np.clip(f, 0.0, idx[0].astype(np.float64), out=f)  # outside: the empty layer
-        np.floor(f, out=f)
-        # np.take, not fancy indexing: ~6x faster for row gathers of a large table.
-        t = np.take(table, (f @ idx[1].astype(np.float64)).astype(np.intp), axis=0)
-        d = flat - t[:, :3]
-        near = np.einsum("ij,ij->i", d, d) <= self.max_distance**2
-        depth = -np.einsum("ij,ij->i", d, t[:, 3:])
-        out = np.where(near, np.maximum(depth, 0.0), 0.0)
+        out = self._depths_grid((xa.reshape(-1, 3) - origin) * (1.0 / h))
         return out.reshape(xa.shape[:-1])
 
     def point_penalties(self, x: ArrayLike) -> FloatArray:
@@ -173,12 +189,14 @@ class SoftCollisionModel:
         """A lower bound of the distance to the cloud per cell of a coarse grid."""
         if self._coarse_cache is None:
             h = 0.01
-            pad = 0.1  # beyond any link's reach: outside the grid nothing can touch
+            pad = _COARSE_PAD  # beyond a link's reach: outside the grid nothing can touch
             lo = self.points.min(axis=0) - pad
             shape = np.ceil((self.points.max(axis=0) + pad - lo) / h).astype(int)
             axes = [lo[k] + h * (np.arange(shape[k]) + 0.5) for k in range(3)]
             centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-            dist, _ = self._tree.query(centres, k=1)
+            # Farther than pad (+ a cell diagonal) the bound is inf instead: links
+            # reaching farther than pad are not culled (`link_penalties_fast`).
+            dist, _ = self._tree.query(centres, k=1, distance_upper_bound=pad + h * np.sqrt(3.0))
             self._coarse_cache = (lo, h, (dist - 0.5 * h * np.sqrt(3.0)).reshape(*shape))
         return self._coarse_cache
 
@@ -207,24 +225,32 @@ class SoftCollisionModel:
         flat = t.reshape(-1, nl, 4, 4)
         out = np.zeros(flat.shape[:2])
         lo, h, lb = self._coarse()
+        origin, h_g = self._table()[:2]
         shape = np.asarray(lb.shape)
         for li, pts, c, rad in self._link_points(hand):
             tl = flat[:, li]
             cw = np.einsum("bij,j->bi", tl[:, :3, :3], c) + tl[:, :3, 3]
             cell = np.floor((cw - lo) / h).astype(np.intp)
-            rows = np.flatnonzero(((cell >= 0) & (cell < shape)).all(axis=1))
-            cc = cell[rows]
-            rows = rows[lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance]
+            if rad + self.max_distance <= _COARSE_PAD:
+                rows = np.flatnonzero(((cell >= 0) & (cell < shape)).all(axis=1))
+                cc = cell[rows]
+                rows = rows[lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance]
+            else:  # a link larger than the grid's margin: no culling
+                rows = np.arange(flat.shape[0])
             if not rows.size:
                 continue
-            # In blocks of ~32k points: the temporaries stay in cache (2x faster
-            # than one pass over all samples' points).
+            # In blocks of ~8k points: the temporaries stay in cache (2.5x faster
+            # than one pass over all samples' points, 1.25x faster than 32k).
             step = max(1, _BLOCK_POINTS // pts.shape[0])
+            pg = pts * (1.0 / h_g)
             for s in range(0, rows.size, step):
                 sel = tl[rows[s : s + step]]
-                # (rows, P, 3), contiguous: x = R p + t for every point p of the link.
-                x = np.matmul(pts[None], np.swapaxes(sel[:, :3, :3], 1, 2)) + sel[:, None, :3, 3]
-                out[rows[s : s + step], li] = np.expm1(self.beta * self.depths_fast(x)).sum(axis=1)
+                # (rows, P, 3), contiguous, in grid units: x' = R p / h + (t - lo) / h
+                # for every point p of the link.
+                x = np.matmul(pg[None], np.swapaxes(sel[:, :3, :3], 1, 2))
+                x += ((sel[:, :3, 3] - origin) * (1.0 / h_g))[:, None, :]
+                d = self._depths_grid(x.reshape(-1, 3)).reshape(x.shape[:2])
+                out[rows[s : s + step], li] = np.expm1(self.beta * d).sum(axis=1)
         return out.reshape(t.shape[:-2])
 
     def log_likelihood(self, hand: HandModel, link_poses_world: ArrayLike) -> FloatArray:

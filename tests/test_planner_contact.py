@@ -126,6 +126,49 @@ def test_collision_penalty(features: SurfaceFeatures, hand: HandModel) -> None:
     assert ll[0] == 0.0 and np.all(np.diff(ll[1:]) < 0)
 
 
+def _grid_penalties(col: SoftCollisionModel, hand: HandModel, links: np.ndarray) -> np.ndarray:
+    """W_i by the plain formula of `depths_fast`: per hand point x, the cloud point c
+    nearest to the centre of x's grid cell (brute force, within max_distance plus a
+    cell diagonal), depth = max(0, -(x - c).n) if |x - c| <= max_distance."""
+    lo, h, nn = col._grid()
+    x = hand.world_points(links).reshape(-1, 3)
+    cell = np.floor((x - lo) / h).astype(int)
+    inside = ((cell >= 0) & (cell < nn.shape)).all(axis=1)
+    centre = lo + h * (cell + 0.5)
+    d2 = ((centre[:, None, :] - col.points[None]) ** 2).sum(axis=-1)
+    j = d2.argmin(axis=1)
+    reach = col.max_distance + h * np.sqrt(3.0)
+    ok = inside & (d2[np.arange(len(x)), j] <= reach**2)
+    d = x - col.points[j]
+    depth = np.maximum(0.0, -(d * col.normals[j]).sum(axis=1))
+    depth = np.where(ok & ((d * d).sum(axis=1) <= col.max_distance**2), depth, 0.0)
+    pen = np.expm1(col.beta * depth).reshape(-1, len(hand.points))
+    rows = np.arange(pen.shape[0])[:, None] * hand.n_links + hand.point_link[None]
+    w = np.bincount(rows.ravel(), weights=pen.ravel(), minlength=pen.shape[0] * hand.n_links)
+    return w.reshape(-1, hand.n_links)
+
+
+def test_fast_collision_penalties_equal_the_plain_grid_formula(
+    features: SurfaceFeatures,
+) -> None:
+    """link_penalties_fast (link culling, blocks, the flat table) = the formula."""
+    hand = HandModel.from_spec(point_spacing=0.015)
+    col = SoftCollisionModel.from_features(features)
+    rng = np.random.default_rng(3)
+    n = 80
+    hw = np.tile(np.eye(4), (n, 1, 1))
+    hw[:, :3, :3] = Rotation.random(n, random_state=4).as_matrix()
+    hw[:, :3, 3] = features.p[rng.integers(len(features.p), size=n)]
+    hw[:, :3, 3] += rng.normal(scale=0.03, size=(n, 3))
+    hw[:10, :3, 3] += 0.5  # far from the object: nothing to evaluate
+    hc = rng.uniform(0.0, 1.2, size=(n, 14))
+    links = hand.world_link_poses(hw, hc)
+    want = _grid_penalties(col, hand, links)
+    got = col.link_penalties_fast(hand, links)
+    assert (want > 0).sum() > 50 and (want[:10] == 0).all()
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
 def test_bad_input_typed_errors(
     features: SurfaceFeatures, hand: HandModel, demo: np.ndarray
 ) -> None:
