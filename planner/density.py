@@ -338,6 +338,7 @@ class ObjectDensity:
 
 DEFAULT_NEAREST = 64  # kernels per query in the k-nearest pass of `PoseDensityStack`
 _SECOND_PASS = 8  # the poses it does not settle: a pass with 8x as many, then the ball
+_CELL_SPLIT = 3  # position cells of the stack's pose filter: cutoff / 3 wide
 
 
 class PoseDensityStack:
@@ -379,31 +380,37 @@ class PoseDensityStack:
             peak = d._log_w + d._log_c4 + d.kappa - np.log(2.0)
             peak -= 1.5 * np.log(2.0 * np.pi * d.sigma_p**2)
             self._peaks.append(np.concatenate([peak, peak, [-np.inf]]))
-        self._cells: dict[float, tuple[FloatArray, NDArray[np.bool_]]] = {}
+        self._cells: dict[float, tuple[FloatArray, float, NDArray[np.bool_]]] = {}
 
-    def _occupied(self, cutoff: float) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """Per density, a grid of cells `cutoff` wide over the kernel positions (in
-        sigma_p units), true where a kernel lies in the cell or a neighbour: a pose
-        in a false cell has no kernel within the cutoff (the joint metric bounds the
-        position distance), so it is -inf without a tree query (a fifth of them)."""
+    def _occupied(self, cutoff: float) -> tuple[FloatArray, float, NDArray[np.bool_]]:
+        """Per density, a grid of cells cutoff / 3 wide over the kernel positions (in
+        sigma_p units), true where a kernel lies within 3 cells along every axis:
+        a pose in a false cell has no kernel within `cutoff` in position (some axis
+        is more than 3 cells, so more than cutoff, away), hence none in the joint
+        metric, so it is -inf without a tree query. (Cells a third of the cutoff:
+        a third of the poses that pass is farther than the cutoff and would come
+        back -inf; with cells as wide as the cutoff, grown by one, that was half.)
+        Returns (corner, cell width, grid)."""
         if cutoff not in self._cells:
+            g = _CELL_SPLIT
+            h = cutoff / g
             x = np.vstack([t.data[:n, :3] for t, n in zip(self._trees, self.sizes, strict=True)])
-            lo = x.min(axis=0) - 2.5 * cutoff  # kernels from cell 2: an empty rim
-            c = np.floor((x - lo) / cutoff).astype(np.intp)
-            shape = (len(self), *(c.max(axis=0) + 3))
+            lo = x.min(axis=0) - (g + 1.5) * h  # kernels from cell g + 1: an empty rim
+            c = np.floor((x - lo) / h).astype(np.intp)
+            shape = (len(self), *(c.max(axis=0) + g + 2))
             occ = np.zeros(shape, dtype=bool)
             occ[self.ids, c[:, 0], c[:, 1], c[:, 2]] = True
-            grown = np.zeros_like(occ)
-            for a in (-1, 0, 1):
-                for b in (-1, 0, 1):
-                    for d in (-1, 0, 1):
-                        grown[:, 1:-1, 1:-1, 1:-1] |= occ[
-                            :,
-                            1 + a : shape[1] - 1 + a,
-                            1 + b : shape[2] - 1 + b,
-                            1 + d : shape[3] - 1 + d,
-                        ]
-            self._cells[cutoff] = (lo, grown)
+            for axis in (1, 2, 3):  # a cube of 2g + 1 cells: one axis at a time
+                grown = occ.copy()
+                n = shape[axis]
+                for k in range(1, g + 1):
+                    lo_sl = [slice(None)] * 4
+                    hi_sl = [slice(None)] * 4
+                    lo_sl[axis], hi_sl[axis] = slice(0, n - k), slice(k, n)
+                    grown[tuple(lo_sl)] |= occ[tuple(hi_sl)]
+                    grown[tuple(hi_sl)] |= occ[tuple(lo_sl)]
+                occ = grown
+            self._cells[cutoff] = (lo, h, occ)
         return self._cells[cutoff]
 
     def __len__(self) -> int:
@@ -435,8 +442,8 @@ class PoseDensityStack:
         x = np.empty((m, 7))
         x[:, :3] = p_ * self.inv_sigma[w, None]
         x[:, 3:7] = q_ * self.sqrt_kappa[w, None]
-        lo, occ = self._occupied(cutoff)
-        c = np.floor((x[:, :3] - lo) / cutoff).astype(np.intp)
+        lo, cell, occ = self._occupied(cutoff)
+        c = np.floor((x[:, :3] - lo) / cell).astype(np.intp)
         np.clip(c, 0, np.asarray(occ.shape[1:]) - 1, out=c)  # the grid's rim is empty
         cand = np.flatnonzero(occ[w, c[:, 0], c[:, 1], c[:, 2]])
         cand = cand[np.argsort(w[cand], kind="stable")]

@@ -304,3 +304,34 @@ def test_curvature_match_equals_the_plain_formula() -> None:
     np.testing.assert_allclose(got[fin], want[fin], rtol=1e-9, atol=1e-9)
     got32 = _log_curvature_match(model, r, np.float32)  # type: ignore[arg-type]
     np.testing.assert_allclose(got32[fin], want[fin], rtol=0, atol=2e-3)
+
+
+def test_pose_stack_cell_filter_keeps_every_pose_with_a_kernel_in_reach() -> None:
+    """The position-cell filter: a pose within the cutoff (in position) of one of
+    its density's kernels is never in a false cell; most far ones are."""
+    rng = np.random.default_rng(12)
+    dens = [
+        ObjectDensity(rng.normal(scale=s, size=(n, 3)), _unit(rng, n), np.zeros((n, 2)))
+        for n, s in ((40, 0.01), (300, 0.03))
+    ]
+    stack = PoseDensityStack(dens)
+    cutoff = 4.0
+    lo, cell, occ = stack._occupied(cutoff)
+    which = rng.integers(2, size=20000)
+    k = np.array([rng.integers(len(dens[i])) for i in which])
+    u = rng.normal(size=(20000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = rng.uniform(0.0, 12.0, size=20000)[:, None]  # sigma_p units
+    x = np.array([dens[i].p[j] / dens[i].sigma_p for i, j in zip(which, k, strict=True)])
+    x += u * r
+    c = np.clip(np.floor((x - lo) / cell).astype(np.intp), 0, np.asarray(occ.shape[1:]) - 1)
+    kept = occ[which, c[:, 0], c[:, 1], c[:, 2]]
+    near = np.array(
+        [
+            np.min(np.linalg.norm(dens[i].p / dens[i].sigma_p - xi, axis=1)) <= cutoff
+            for i, xi in zip(which, x, strict=True)
+        ]
+    )
+    assert near.sum() > 1000 and (~near).sum() > 1000
+    assert kept[near].all()
+    assert (~kept[~near]).mean() > 0.5
