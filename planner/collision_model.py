@@ -131,39 +131,52 @@ class SoftCollisionModel:
         """The grid of `_grid` for lookups in grid units (x' = (x - lo) / h, lo the
         corner of the grid with one empty layer around it): (lo, h, (max cell,
         strides) (2, 3) as floats, per flat cell the row (int32) of its nearest cloud
-        point, the rows (N + 1, 6): points in grid units and normals, a last row "no
-        point" (far away, so its distance test fails)). Why: the cell table is 4
-        bytes a cell (it stays in cache) and the rows are the cloud's, not a 48-byte
-        row per cell; in grid units the hand points need no shift and scale."""
+        point, the columns (6, N + 1): points in grid units and normals, a last
+        entry "no point" (far away, so its distance test fails)). Why: the cell
+        table is 4 bytes a cell (it stays in cache) and the rows are the cloud's,
+        not a 48-byte row per cell; in grid units the hand points need no shift and
+        scale; by columns, every step is a contiguous 1-D operation."""
         if self._table_cache is None:
             lo, h, nn = self._grid()
             padded = np.full(np.asarray(nn.shape) + 2, -1, dtype=np.intp)
             padded[1:-1, 1:-1, 1:-1] = nn
             n = self.points.shape[0]
             origin = lo - h
-            rows = np.zeros((n + 1, 6))
-            rows[:-1, :3] = (self.points - origin) * (1.0 / h)
-            rows[:-1, 3:] = self.normals
-            rows[-1, :3] = 1e9  # "no point": never within max_distance
+            cols = np.zeros((6, n + 1))
+            cols[:3, :-1] = ((self.points - origin) * (1.0 / h)).T
+            cols[3:, :-1] = self.normals.T
+            cols[:3, -1] = 1e9  # "no point": never within max_distance
             flat = padded.reshape(-1)
             cell_row = np.where(flat >= 0, flat, n).astype(np.int32)
             shape = np.asarray(padded.shape, dtype=np.intp)
             strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.intp)
             idx = np.stack([shape - 1, strides]).astype(np.float64)
-            self._table_cache = (origin, h, idx, cell_row, rows)
+            self._table_cache = (origin, h, idx, cell_row, cols)
         return self._table_cache
 
-    def _depths_grid(self, xg: FloatArray) -> FloatArray:
-        """`depths_fast` of points (M, 3) given in grid units (`_table`)."""
-        _, h, idx, cell_row, rows = self._table()
-        f = np.clip(xg, 0.0, idx[0])  # outside: the empty layer
-        np.floor(f, out=f)
-        # np.take, not fancy indexing: ~6x faster for row gathers.
-        t = np.take(rows, np.take(cell_row, (f @ idx[1]).astype(np.intp)), axis=0)
-        d = xg - t[:, :3]
-        near = np.einsum("ij,ij->i", d, d) <= (self.max_distance / h) ** 2
-        depth = np.einsum("ij,ij->i", d, t[:, 3:]) * -h
-        return np.asarray(np.where(near, np.maximum(depth, 0.0), 0.0))
+    def _depths_grid(self, x: FloatArray) -> FloatArray:
+        """`depths_fast` of points given in grid units (`_table`) by coordinate:
+        x (3, ...) -> (...)."""
+        _, h, idx, cell_row, cols = self._table()
+        cell = np.zeros(x.shape[1:])
+        for k in range(3):
+            f = np.clip(x[k], 0.0, idx[0, k])  # outside: the empty layer
+            np.floor(f, out=f)
+            f *= idx[1, k]
+            cell += f  # integers below 2^53: exact in any order
+        # np.take, not fancy indexing: ~6x faster for gathers.
+        t = np.take(cols, np.take(cell_row, cell.astype(np.intp)), axis=1)
+        d = x - t[:3]
+        dd = d[0] * d[0]
+        dd += d[1] * d[1]
+        dd += d[2] * d[2]
+        dn = d[0] * t[3]
+        dn += d[1] * t[4]
+        dn += d[2] * t[5]
+        dn *= -h
+        np.maximum(dn, 0.0, out=dn)
+        dn[dd > (self.max_distance / h) ** 2] = 0.0
+        return np.asarray(dn)
 
     def depths_fast(self, x: ArrayLike) -> FloatArray:
         """`depths`, with the nearest cloud point looked up in a grid (cell
@@ -173,7 +186,7 @@ class SoftCollisionModel:
         planes differ by ~ d^2 * curvature / 2, a few hundredths of a mm)."""
         origin, h = self._table()[:2]
         xa = np.asarray(x, dtype=np.float64)
-        out = self._depths_grid((xa.reshape(-1, 3) - origin) * (1.0 / h))
+        out = self._depths_grid(((xa.reshape(-1, 3) - origin) * (1.0 / h)).T)
         return out.reshape(xa.shape[:-1])
 
     def point_penalties(self, x: ArrayLike) -> FloatArray:
@@ -252,14 +265,18 @@ class SoftCollisionModel:
             # In blocks of ~8k points: the temporaries stay in cache (2.5x faster
             # than one pass over all samples' points, 1.25x faster than 32k).
             step = max(1, _BLOCK_POINTS // pts.shape[0])
-            pg = pts * (1.0 / h_g)
+            # The link's points in grid units, homogeneous: (4, P).
+            pg = np.vstack([pts.T * (1.0 / h_g), np.ones((1, pts.shape[0]))])
             for s in range(0, rows.size, step):
                 sel = tl[rows[s : s + step]]
-                # (rows, P, 3), contiguous, in grid units: x' = R p / h + (t - lo) / h
-                # for every point p of the link.
-                x = np.matmul(pg[None], np.swapaxes(sel[:, :3, :3], 1, 2))
-                x += ((sel[:, :3, 3] - origin) * (1.0 / h_g))[:, None, :]
-                d = self._depths_grid(x.reshape(-1, 3)).reshape(x.shape[:2])
+                # x' = R p / h + (t - lo) / h for every point p of the link: one 2-D
+                # matmul (rows * 3, 4) x (4, P) (a batched (P,3)x(3,3) matmul is 5x
+                # slower), read as (3, rows, P).
+                m = np.empty((sel.shape[0], 3, 4))
+                m[:, :, :3] = sel[:, :3, :3]
+                m[:, :, 3] = (sel[:, :3, 3] - origin) * (1.0 / h_g)
+                x = (m.reshape(-1, 4) @ pg).reshape(sel.shape[0], 3, -1)
+                d = self._depths_grid(np.moveaxis(x, 1, 0))
                 out[rows[s : s + step], li] = np.expm1(self.beta * d).sum(axis=1)
         return out.reshape(t.shape[:-2])
 
