@@ -184,7 +184,8 @@ def _pca_frames(
     cnt = m.sum(axis=1)  # (N,1)
     mean = (nb * m).sum(axis=1) / cnt
     d = (nb - mean[:, None, :]) * m
-    cov = np.einsum("nki,nkj->nij", d, d) / cnt[..., None]
+    # Batched matmuls, not einsum "nki,nkj->nij": the same sums, 4-30x faster.
+    cov = np.matmul(np.swapaxes(d, 1, 2), d) / cnt[..., None]
     _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     return vecs[:, :, 0], vecs[:, :, 2]
 
@@ -208,8 +209,9 @@ def _quadric_curvatures(
     w = np.einsum("nkj,nj->nk", rel, n)
     m = mask.astype(np.float64)
     a = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=-1) * m[..., None]
-    ata = np.einsum("nki,nkj->nij", a, a) + 1e-9 * np.eye(6)
-    atb = np.einsum("nki,nk->ni", a, w * m)
+    at = np.swapaxes(a, 1, 2)
+    ata = np.matmul(at, a) + 1e-9 * np.eye(6)
+    atb = np.matmul(at, (w * m)[..., None])[..., 0]
     coef = np.linalg.solve(ata, atb[..., None])[..., 0]
     # Shape operator S = -Hessian of w (curvature positive when bending away from n).
     s11 = -2.0 * coef[:, 0] / radius
