@@ -44,7 +44,11 @@ DEFAULT_MAX_DISTANCE = 0.02  # m
 # (1 mm costs as much as 1 cm behind the seen surface).
 DEFAULT_PLANE_BETA = 1000.0  # 1/m
 DEFAULT_GRID_CELL = 0.003  # m, cell of the nearest-point grid of `depths_fast`
-_BLOCK_POINTS = 32768  # hand points per block in `link_penalties_fast`
+_BLOCK_POINTS = 8192  # hand points per block in `link_penalties_fast`
+# KD-tree leaf size: the grids' ~10^5 nearest-point queries (one per cell) are
+# 1.3x (fine grid) to 2x (coarse) faster with leaves of 64 than of 16 (the default).
+_LEAFSIZE = 64
+_COARSE_PAD = 0.1  # m, the coarse culling grid around the cloud (the palm reaches ~0.085)
 
 
 _LinkPoints = tuple[int, FloatArray, FloatArray, float]  # link, points, centre, radius
@@ -93,11 +97,13 @@ class SoftCollisionModel:
             if not (np.isfinite(p0).all() and np.isfinite(n0).all() and norm > 0):
                 raise CollisionModelError(f"the support plane must be finite, got {plane!r}")
             self.plane = (p0, n0 / norm)
-        self._tree = cKDTree(p)
+        self._tree = cKDTree(p, leafsize=_LEAFSIZE)
         self.grid_cell = DEFAULT_GRID_CELL
         self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None
         self._coarse_cache: tuple[FloatArray, float, FloatArray] | None = None
-        self._table_cache: tuple[FloatArray, float, NDArray[np.intp], FloatArray] | None = None
+        self._table_cache: (
+            tuple[FloatArray, float, FloatArray, NDArray[np.int32], FloatArray] | None
+        ) = None
         self._links_cache: (
             tuple[HandModel, list[tuple[int, FloatArray, FloatArray, float]]] | None
         ) = None
@@ -129,29 +135,71 @@ class SoftCollisionModel:
             axes = [lo[k] + h * (np.arange(shape[k]) + 0.5) for k in range(3)]
             centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
             reach = self.max_distance + h * np.sqrt(3.0)
-            dist, idx = self._tree.query(centres, k=1, distance_upper_bound=reach)
-            nn = np.where(np.isfinite(dist), idx, -1).astype(np.intp).reshape(*shape)
+            # Only centres that the coarse grid's lower bound leaves within reach
+            # are queried (the others have no point in reach: -1 either way); the
+            # queries that find nothing were 60 % of the time, these are 70 % of them.
+            clo, ch, lb = self._coarse()
+            cc = np.floor((centres - clo) / ch).astype(np.intp)
+            ask = ~((cc >= 0) & (cc < lb.shape)).all(axis=1)
+            np.clip(cc, 0, np.asarray(lb.shape) - 1, out=cc)
+            ask |= lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= reach
+            nn = np.full(centres.shape[0], -1, dtype=np.intp)
+            dist, idx = self._tree.query(centres[ask], k=1, distance_upper_bound=reach)
+            nn[ask] = np.where(np.isfinite(dist), idx, -1)
+            nn = nn.reshape(*shape)
             self._grid_cache = (lo, h, nn)
         return self._grid_cache
 
-    def _table(self) -> tuple[FloatArray, float, NDArray[np.intp], FloatArray]:
-        """The grid of `_grid` as one flat table: per cell its nearest cloud point and
-        normal (6,), one empty layer around the grid and a last row "no point" (far
-        away, so its distance test fails). Why: one gather per hand point instead of
-        a cell check, an index lookup and two gathers."""
+    def _table(self) -> tuple[FloatArray, float, FloatArray, NDArray[np.int32], FloatArray]:
+        """The grid of `_grid` for lookups in grid units (x' = (x - lo) / h, lo the
+        corner of the grid with one empty layer around it): (lo, h, (max cell,
+        strides) (2, 3) as floats, per flat cell the row (int32) of its nearest cloud
+        point, the columns (6, N + 1): points in grid units and normals, a last
+        entry "no point" (far away, so its distance test fails)). Why: the cell
+        table is 4 bytes a cell (it stays in cache) and the rows are the cloud's,
+        not a 48-byte row per cell; in grid units the hand points need no shift and
+        scale; by columns, every step is a contiguous 1-D operation."""
         if self._table_cache is None:
             lo, h, nn = self._grid()
             padded = np.full(np.asarray(nn.shape) + 2, -1, dtype=np.intp)
             padded[1:-1, 1:-1, 1:-1] = nn
-            rows = np.full((self.points.shape[0] + 1, 6), 0.0)
-            rows[:-1, :3], rows[:-1, 3:] = self.points, self.normals
-            rows[-1, :3] = 1e6  # "no point": never within max_distance
+            n = self.points.shape[0]
+            origin = lo - h
+            cols = np.zeros((6, n + 1))
+            cols[:3, :-1] = ((self.points - origin) * (1.0 / h)).T
+            cols[3:, :-1] = self.normals.T
+            cols[:3, -1] = 1e9  # "no point": never within max_distance
             flat = padded.reshape(-1)
-            table = rows[np.where(flat >= 0, flat, self.points.shape[0])]
+            cell_row = np.where(flat >= 0, flat, n).astype(np.int32)
             shape = np.asarray(padded.shape, dtype=np.intp)
             strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.intp)
-            self._table_cache = (lo - h, h, np.stack([shape - 1, strides]), table)
+            idx = np.stack([shape - 1, strides]).astype(np.float64)
+            self._table_cache = (origin, h, idx, cell_row, cols)
         return self._table_cache
+
+    def _depths_grid(self, x: FloatArray) -> FloatArray:
+        """`depths_fast` of points given in grid units (`_table`) by coordinate:
+        x (3, ...) -> (...)."""
+        _, h, idx, cell_row, cols = self._table()
+        cell = np.zeros(x.shape[1:])
+        for k in range(3):
+            f = np.clip(x[k], 0.0, idx[0, k])  # outside: the empty layer
+            np.floor(f, out=f)
+            f *= idx[1, k]
+            cell += f  # integers below 2^53: exact in any order
+        # np.take, not fancy indexing: ~6x faster for gathers.
+        t = np.take(cols, np.take(cell_row, cell.astype(np.intp)), axis=1)
+        d = x - t[:3]
+        dd = d[0] * d[0]
+        dd += d[1] * d[1]
+        dd += d[2] * d[2]
+        dn = d[0] * t[3]
+        dn += d[1] * t[4]
+        dn += d[2] * t[5]
+        dn *= -h
+        np.maximum(dn, 0.0, out=dn)
+        dn[dd > (self.max_distance / h) ** 2] = 0.0
+        return np.asarray(dn)
 
     def depths_fast(self, x: ArrayLike) -> FloatArray:
         """`depths`, with the nearest cloud point looked up in a grid (cell
@@ -159,18 +207,9 @@ class SoftCollisionModel:
         cell's centre, at most a cell diagonal from the true nearest; the depth is
         still measured from x to c's tangent plane (on a smooth surface the two
         planes differ by ~ d^2 * curvature / 2, a few hundredths of a mm)."""
-        lo, h, idx, table = self._table()
+        origin, h = self._table()[:2]
         xa = np.asarray(x, dtype=np.float64)
-        flat = xa.reshape(-1, 3)
-        f = (flat - lo) * (1.0 / h)
-        np.clip(f, 0.0, idx[0].astype(np.float64), out=f)  # outside: the empty layer
-        np.floor(f, out=f)
-        # np.take, not fancy indexing: ~6x faster for row gathers of a large table.
-        t = np.take(table, (f @ idx[1].astype(np.float64)).astype(np.intp), axis=0)
-        d = flat - t[:, :3]
-        near = np.einsum("ij,ij->i", d, d) <= self.max_distance**2
-        depth = -np.einsum("ij,ij->i", d, t[:, 3:])
-        out = np.where(near, np.maximum(depth, 0.0), 0.0)
+        out = self._depths_grid(((xa.reshape(-1, 3) - origin) * (1.0 / h)).T)
         return out.reshape(xa.shape[:-1])
 
     def plane_depths(self, x: ArrayLike) -> FloatArray:
@@ -206,12 +245,14 @@ class SoftCollisionModel:
         """A lower bound of the distance to the cloud per cell of a coarse grid."""
         if self._coarse_cache is None:
             h = 0.01
-            pad = 0.1  # beyond any link's reach: outside the grid nothing can touch
+            pad = _COARSE_PAD  # beyond a link's reach: outside the grid nothing can touch
             lo = self.points.min(axis=0) - pad
             shape = np.ceil((self.points.max(axis=0) + pad - lo) / h).astype(int)
             axes = [lo[k] + h * (np.arange(shape[k]) + 0.5) for k in range(3)]
             centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-            dist, _ = self._tree.query(centres, k=1)
+            # Farther than pad (+ a cell diagonal) the bound is inf instead: links
+            # reaching farther than pad are not culled (`link_penalties_fast`).
+            dist, _ = self._tree.query(centres, k=1, distance_upper_bound=pad + h * np.sqrt(3.0))
             self._coarse_cache = (lo, h, (dist - 0.5 * h * np.sqrt(3.0)).reshape(*shape))
         return self._coarse_cache
 
@@ -240,30 +281,44 @@ class SoftCollisionModel:
         flat = t.reshape(-1, nl, 4, 4)
         out = np.zeros(flat.shape[:2])
         lo, h, lb = self._coarse()
+        origin, h_g = self._table()[:2]
         shape = np.asarray(lb.shape)
         for li, pts, c, rad in self._link_points(hand):
             tl = flat[:, li]
             cw = np.einsum("bij,j->bi", tl[:, :3, :3], c) + tl[:, :3, 3]
             cell = np.floor((cw - lo) / h).astype(np.intp)
-            inside = ((cell >= 0) & (cell < shape)).all(axis=1)
-            cc = np.clip(cell, 0, shape - 1)
-            near = inside & (lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance)
-            below = np.zeros_like(near)
-            if self.plane is not None:
-                below = (cw - self.plane[0]) @ self.plane[1] < rad
-            rows = np.flatnonzero(near | below)
+            if rad + self.max_distance <= _COARSE_PAD:
+                inside = ((cell >= 0) & (cell < shape)).all(axis=1)
+                cc = np.clip(cell, 0, shape - 1)
+                near = inside & (lb[cc[:, 0], cc[:, 1], cc[:, 2]] <= rad + self.max_distance)
+            else:  # a link larger than the grid's margin: no culling
+                near = np.ones(flat.shape[0], dtype=bool)
+            if self.plane is not None:  # the plane has no distance cut-off
+                near |= (cw - self.plane[0]) @ self.plane[1] < rad
+            rows = np.flatnonzero(near)
             if not rows.size:
                 continue
-            # In blocks of ~32k points: the temporaries stay in cache (2x faster
-            # than one pass over all samples' points).
+            # In blocks of ~8k points: the temporaries stay in cache (2.5x faster
+            # than one pass over all samples' points, 1.25x faster than 32k).
             step = max(1, _BLOCK_POINTS // pts.shape[0])
+            # The link's points in grid units, homogeneous: (4, P).
+            pg = np.vstack([pts.T * (1.0 / h_g), np.ones((1, pts.shape[0]))])
             for s in range(0, rows.size, step):
                 sel = tl[rows[s : s + step]]
-                # (rows, P, 3), contiguous: x = R p + t for every point p of the link.
-                x = np.matmul(pts[None], np.swapaxes(sel[:, :3, :3], 1, 2)) + sel[:, None, :3, 3]
-                pen = np.expm1(self.beta * self.depths_fast(x))
+                # x' = R p / h + (t - lo) / h for every point p of the link: one 2-D
+                # matmul (rows * 3, 4) x (4, P) (a batched (P,3)x(3,3) matmul is 5x
+                # slower), read as (3, rows, P).
+                m = np.empty((sel.shape[0], 3, 4))
+                m[:, :, :3] = sel[:, :3, :3]
+                m[:, :, 3] = (sel[:, :3, 3] - origin) * (1.0 / h_g)
+                x = (m.reshape(-1, 4) @ pg).reshape(sel.shape[0], 3, -1)
+                d = self._depths_grid(np.moveaxis(x, 1, 0))
+                pen = np.expm1(self.beta * d)
                 if self.plane is not None:
-                    pen += np.expm1(self.plane_beta * self.plane_depths(x))
+                    # Depth below the plane of x = origin + h x' (grid units back to m).
+                    p0, n0 = self.plane
+                    below = float((p0 - origin) @ n0) - h_g * np.einsum("k,rkp->rp", n0, x)
+                    pen += np.expm1(self.plane_beta * np.maximum(below, 0.0))
                 out[rows[s : s + step], li] = pen.sum(axis=1)
         return out.reshape(t.shape[:-2])
 

@@ -336,7 +336,9 @@ class ObjectDensity:
         return DensitySamples(p=p, q=q, r=r, index=np.asarray(j, dtype=np.intp))
 
 
-DEFAULT_NEAREST = 32  # kernels per query in the k-nearest pass of `PoseDensityStack`
+DEFAULT_NEAREST = 64  # kernels per query in the k-nearest pass of `PoseDensityStack`
+_SECOND_PASS = 8  # the poses it does not settle: a pass with 8x as many, then the ball
+_CELL_SPLIT = 3  # position cells of the stack's pose filter: cutoff / 3 wide
 
 
 class PoseDensityStack:
@@ -347,8 +349,11 @@ class PoseDensityStack:
     1.5x faster queries here). Exact: the k nearest kernels (arrays, no Python
     lists) give the kernel exponents directly (-0.5 * distance^2, the joint
     metric); a pose whose k-th nearest kernel is still inside the cutoff is redone
-    with a ball query (every kernel within the cutoff), as before. Poses in a
-    position cell with no kernel near are -inf without a tree query."""
+    with 8k nearest, and if the 8k-th is still inside, with a ball query (every
+    kernel within the cutoff), as before (the k-nearest passes: arrays, a tenth of
+    the ball's time per pose; k = 64 then 512 instead of 32 then the ball: the
+    contact term 1.4x faster). Poses in a position cell with no kernel near are
+    -inf without a tree query."""
 
     def __init__(self, densities: Sequence[ObjectDensity], *, nearest: int = DEFAULT_NEAREST):
         if not densities:
@@ -375,31 +380,37 @@ class PoseDensityStack:
             peak = d._log_w + d._log_c4 + d.kappa - np.log(2.0)
             peak -= 1.5 * np.log(2.0 * np.pi * d.sigma_p**2)
             self._peaks.append(np.concatenate([peak, peak, [-np.inf]]))
-        self._cells: dict[float, tuple[FloatArray, NDArray[np.bool_]]] = {}
+        self._cells: dict[float, tuple[FloatArray, float, NDArray[np.bool_]]] = {}
 
-    def _occupied(self, cutoff: float) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """Per density, a grid of cells `cutoff` wide over the kernel positions (in
-        sigma_p units), true where a kernel lies in the cell or a neighbour: a pose
-        in a false cell has no kernel within the cutoff (the joint metric bounds the
-        position distance), so it is -inf without a tree query (a fifth of them)."""
+    def _occupied(self, cutoff: float) -> tuple[FloatArray, float, NDArray[np.bool_]]:
+        """Per density, a grid of cells cutoff / 3 wide over the kernel positions (in
+        sigma_p units), true where a kernel lies within 3 cells along every axis:
+        a pose in a false cell has no kernel within `cutoff` in position (some axis
+        is more than 3 cells, so more than cutoff, away), hence none in the joint
+        metric, so it is -inf without a tree query. (Cells a third of the cutoff:
+        a third of the poses that pass is farther than the cutoff and would come
+        back -inf; with cells as wide as the cutoff, grown by one, that was half.)
+        Returns (corner, cell width, grid)."""
         if cutoff not in self._cells:
+            g = _CELL_SPLIT
+            h = cutoff / g
             x = np.vstack([t.data[:n, :3] for t, n in zip(self._trees, self.sizes, strict=True)])
-            lo = x.min(axis=0) - 2.5 * cutoff  # kernels from cell 2: an empty rim
-            c = np.floor((x - lo) / cutoff).astype(np.intp)
-            shape = (len(self), *(c.max(axis=0) + 3))
+            lo = x.min(axis=0) - (g + 1.5) * h  # kernels from cell g + 1: an empty rim
+            c = np.floor((x - lo) / h).astype(np.intp)
+            shape = (len(self), *(c.max(axis=0) + g + 2))
             occ = np.zeros(shape, dtype=bool)
             occ[self.ids, c[:, 0], c[:, 1], c[:, 2]] = True
-            grown = np.zeros_like(occ)
-            for a in (-1, 0, 1):
-                for b in (-1, 0, 1):
-                    for d in (-1, 0, 1):
-                        grown[:, 1:-1, 1:-1, 1:-1] |= occ[
-                            :,
-                            1 + a : shape[1] - 1 + a,
-                            1 + b : shape[2] - 1 + b,
-                            1 + d : shape[3] - 1 + d,
-                        ]
-            self._cells[cutoff] = (lo, grown)
+            for axis in (1, 2, 3):  # a cube of 2g + 1 cells: one axis at a time
+                grown = occ.copy()
+                n = shape[axis]
+                for k in range(1, g + 1):
+                    lo_sl = [slice(None)] * 4
+                    hi_sl = [slice(None)] * 4
+                    lo_sl[axis], hi_sl[axis] = slice(0, n - k), slice(k, n)
+                    grown[tuple(lo_sl)] |= occ[tuple(hi_sl)]
+                    grown[tuple(hi_sl)] |= occ[tuple(lo_sl)]
+                occ = grown
+            self._cells[cutoff] = (lo, h, occ)
         return self._cells[cutoff]
 
     def __len__(self) -> int:
@@ -431,8 +442,8 @@ class PoseDensityStack:
         x = np.empty((m, 7))
         x[:, :3] = p_ * self.inv_sigma[w, None]
         x[:, 3:7] = q_ * self.sqrt_kappa[w, None]
-        lo, occ = self._occupied(cutoff)
-        c = np.floor((x[:, :3] - lo) / cutoff).astype(np.intp)
+        lo, cell, occ = self._occupied(cutoff)
+        c = np.floor((x[:, :3] - lo) / cell).astype(np.intp)
         np.clip(c, 0, np.asarray(occ.shape[1:]) - 1, out=c)  # the grid's rim is empty
         cand = np.flatnonzero(occ[w, c[:, 0], c[:, 1], c[:, 2]])
         cand = cand[np.argsort(w[cand], kind="stable")]
@@ -441,15 +452,18 @@ class PoseDensityStack:
             rows = cand[bounds[i] : bounds[i + 1]]
             tree, n2 = self._trees[i], 2 * int(self.sizes[i])
             # The fast pass drops log1p(exp(-2 kappa t)), t >= 1 - cutoff^2 / (2 kappa).
+            redo = rows
             if 2.0 * self.kappa[i] - cutoff**2 > 40.0:
-                k = min(self.nearest, n2)
-                d, idx = tree.query(x[rows], k=k, distance_upper_bound=cutoff, workers=_workers())
-                d = np.asarray(d).reshape(rows.size, k)
-                idx = np.minimum(np.asarray(idx).reshape(rows.size, k), n2)
-                out[rows] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
-                redo = rows[np.isfinite(d[:, -1])] if k < n2 else rows[:0]
-            else:
-                redo = rows
+                for k in (min(self.nearest, n2), min(_SECOND_PASS * self.nearest, n2)):
+                    d, idx = tree.query(
+                        x[redo], k=k, distance_upper_bound=cutoff, workers=_workers()
+                    )
+                    d = np.asarray(d).reshape(redo.size, k)
+                    idx = np.minimum(np.asarray(idx).reshape(redo.size, k), n2)
+                    out[redo] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
+                    redo = redo[np.isfinite(d[:, -1])] if k < n2 else redo[:0]
+                    if not redo.size:
+                        break
             if redo.size:
                 out[redo] = self._ball(int(i), x[redo], p_[redo], q_[redo], cutoff)
         return out

@@ -17,7 +17,12 @@ from rpgrip.planner.density import (
 )
 from rpgrip.planner.errors import DensityError
 from rpgrip.planner.features import SurfaceFeatures
-from rpgrip.planner.query import _gumbel_argmax, rotation_quaternions
+from rpgrip.planner.query import (
+    _log_curvature_match,
+    _row_searchsorted,
+    _sample_rows,
+    rotation_quaternions,
+)
 
 
 def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -206,12 +211,19 @@ def test_pose_density_stack_matches_the_pairwise_sum() -> None:
     give the plain sum over the kernels inside the cutoff."""
     rng = np.random.default_rng(11)
     dens = []
-    for n, spread in ((300, 0.02), (50, 0.005), (800, 0.003)):  # the last: > 32 in reach
-        q = _unit(rng, n)
+    # The last two: more than 64 and more than 512 kernels in reach (the second
+    # k-nearest pass and the ball fallback), orientations about one mean.
+    for n, spread, conc in (
+        (300, 0.02, 0),
+        (50, 0.005, 0),
+        (800, 0.003, 2000),
+        (3000, 0.001, 3000),
+    ):
+        q = _unit(rng, n) if not conc else sample_vmf4(np.tile(_unit(rng, 1), (n, 1)), conc, rng)
         w = rng.uniform(0.5, 1.5, n)
         dens.append(ObjectDensity(rng.normal(scale=spread, size=(n, 3)), q, np.zeros((n, 2)), w))
     stack = PoseDensityStack(dens)
-    which = rng.integers(3, size=600)
+    which = rng.integers(4, size=800)
     k = np.array([rng.integers(len(dens[i])) for i in which])
     p = np.array([dens[i].p[j] for i, j in zip(which, k, strict=True)])
     p += rng.normal(scale=0.006, size=p.shape)
@@ -229,14 +241,97 @@ def test_pose_density_stack_matches_the_pairwise_sum() -> None:
     assert np.isneginf(got[:50]).all()
 
 
-def test_rotation_quaternions_and_gumbel_draws_match_scipy_and_numpy() -> None:
+def test_rotation_quaternions_match_scipy() -> None:
     from scipy.spatial.transform import Rotation
 
     r = Rotation.random(2000, random_state=3)
     want = r.as_quat()
     want[want[:, 3] < 0] *= -1.0
     np.testing.assert_allclose(rotation_quaternions(r.as_matrix()), want, atol=1e-12)
-    lm = np.random.default_rng(4).normal(size=(500, 200)) * 6.0
+
+
+def test_row_searchsorted_is_numpy_searchsorted_per_row() -> None:
+    rng = np.random.default_rng(4)
+    for width in (1, 2, 7, 64, 515):
+        cum = np.cumsum(rng.random((30, width)) * (rng.random((30, width)) < 0.7), axis=1)
+        rows = rng.integers(30, size=400)
+        target = rng.uniform(-0.1, 1.1, size=400) * cum[rows, -1]
+        target[:20] = cum[rows[:20], rng.integers(width, size=20)]  # ties: side="right"
+        want = [np.searchsorted(cum[i], t, side="right") for i, t in zip(rows, target, strict=True)]
+        assert np.array_equal(_row_searchsorted(cum, rows, target), want)
+
+
+def test_sample_rows_draws_follow_the_row_probabilities() -> None:
+    rng = np.random.default_rng(4)
+    lm = rng.normal(size=(3, 40)) * 2.0
     lm[:, 7] = -np.inf  # a zero-weight kernel is never drawn
-    a = np.argmax(lm + np.random.default_rng(5).gumbel(size=lm.shape), axis=1)
-    assert np.array_equal(_gumbel_argmax(lm, np.random.default_rng(5)), a)
+    lm[:, -1] = -np.inf  # nor a trailing one (u * total rounding up)
+    lm[2, :] = -np.inf
+    lm[2, 5] = 3.0  # a row with one possible kernel
+    rows = np.repeat(np.arange(3), 200_000)
+    k = _sample_rows(lm, rows, np.random.default_rng(5))
+    for i in range(3):
+        p = np.exp(lm[i] - lm[i].max())
+        p /= p.sum()
+        got = np.bincount(k[rows == i], minlength=40) / 200_000
+        assert got[p == 0].sum() == 0
+        # Multinomial frequencies: within 5 standard deviations of p.
+        np.testing.assert_array_less(np.abs(got - p), 5.0 * np.sqrt(p * (1 - p) / 200_000) + 1e-12)
+        # And as a whole: the chi-square statistic of 38 free cells.
+        if i < 2:
+            e = p[p > 0] * 200_000
+            chi2 = (((got[p > 0] * 200_000) - e) ** 2 / e).sum()
+            assert chi2 < 75.0  # p ~ 1e-4 for 38 degrees of freedom
+
+
+def test_curvature_match_equals_the_plain_formula() -> None:
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(6)
+    k = 300
+    w = rng.random(k)
+    w[3] = 0.0
+    dens = ObjectDensity(rng.normal(size=(k, 3)), _unit(rng, k), rng.normal(size=(k, 2)) * 150.0, w)
+    r = rng.normal(size=(500, 2)) * 150.0
+    with np.errstate(divide="ignore"):
+        want = np.log(dens.weights)[None, :] + log_gaussian(
+            r[:, None, :], dens.r[None, :, :], dens.sigma_r
+        )
+    model = SimpleNamespace(density=dens)
+    got = _log_curvature_match(model, r)  # type: ignore[arg-type]
+    fin = np.isfinite(want)
+    assert np.array_equal(np.isfinite(got), fin)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-9, atol=1e-9)
+    got32 = _log_curvature_match(model, r, np.float32)  # type: ignore[arg-type]
+    np.testing.assert_allclose(got32[fin], want[fin], rtol=0, atol=2e-3)
+
+
+def test_pose_stack_cell_filter_keeps_every_pose_with_a_kernel_in_reach() -> None:
+    """The position-cell filter: a pose within the cutoff (in position) of one of
+    its density's kernels is never in a false cell; most far ones are."""
+    rng = np.random.default_rng(12)
+    dens = [
+        ObjectDensity(rng.normal(scale=s, size=(n, 3)), _unit(rng, n), np.zeros((n, 2)))
+        for n, s in ((40, 0.01), (300, 0.03))
+    ]
+    stack = PoseDensityStack(dens)
+    cutoff = 4.0
+    lo, cell, occ = stack._occupied(cutoff)
+    which = rng.integers(2, size=20000)
+    k = np.array([rng.integers(len(dens[i])) for i in which])
+    u = rng.normal(size=(20000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = rng.uniform(0.0, 12.0, size=20000)[:, None]  # sigma_p units
+    x = np.array([dens[i].p[j] / dens[i].sigma_p for i, j in zip(which, k, strict=True)])
+    x += u * r
+    c = np.clip(np.floor((x - lo) / cell).astype(np.intp), 0, np.asarray(occ.shape[1:]) - 1)
+    kept = occ[which, c[:, 0], c[:, 1], c[:, 2]]
+    near = np.array(
+        [
+            np.min(np.linalg.norm(dens[i].p / dens[i].sigma_p - xi, axis=1)) <= cutoff
+            for i, xi in zip(which, x, strict=True)
+        ]
+    )
+    assert near.sum() > 1000 and (~near).sum() > 1000
+    assert kept[near].all()
+    assert (~kept[~near]).mean() > 0.5
