@@ -6,9 +6,9 @@ import json
 import os
 import tempfile
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -19,16 +19,15 @@ class FileFormatError(RpgripError):
     """A file is missing, unreadable, corrupt, or of another kind or version."""
 
 
-def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
-    """Write JSON next to `path`, fsync, then rename over it: a crash mid-write
-    leaves the old file intact, never a half-written one."""
+def _write_atomic(path: str | Path, mode: str, write: Callable[[IO[Any]], None]) -> Path:
+    """Run `write` on a temporary file next to `path`, fsync, then rename it over
+    `path`: a crash mid-write leaves the old file intact, never a half-written one."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True, allow_nan=False)
-            f.write("\n")
+        with os.fdopen(fd, mode) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, out)
@@ -36,6 +35,16 @@ def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return out
+
+
+def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
+    """Write JSON atomically (`_write_atomic`)."""
+
+    def write(f: IO[Any]) -> None:
+        json.dump(data, f, indent=2, sort_keys=True, allow_nan=False)
+        f.write("\n")
+
+    return _write_atomic(path, "w", write)
 
 
 def read_json(path: str | Path, kind: str, version: int) -> dict[str, Any]:
@@ -59,23 +68,11 @@ def read_json(path: str | Path, kind: str, version: int) -> dict[str, Any]:
 
 def write_npz_atomic(path: str | Path, meta: dict[str, Any], arrays: Mapping[str, Any]) -> Path:
     """One compressed .npz of `arrays` with the JSON `meta` inside (no pickles),
-    written next to `path`, fsynced and renamed over it (as `write_json_atomic`).
-    OSError and a non-JSON-safe `meta` (ValueError, TypeError) propagate."""
-    out = Path(path)
+    written atomically (`_write_atomic`). OSError and a non-JSON-safe `meta`
+    (ValueError, TypeError) propagate."""
     text = json.dumps(meta, sort_keys=True, allow_nan=False)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            payload: dict[str, Any] = {"meta": np.array(text), **arrays}
-            np.savez_compressed(f, **payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    payload: dict[str, Any] = {"meta": np.array(text), **arrays}
+    return _write_atomic(path, "wb", lambda f: np.savez_compressed(f, **payload))
 
 
 def read_npz(

@@ -291,12 +291,7 @@ class ObjectDensity:
         i = np.repeat(np.arange(m), counts)
         lk = self.log_kernels(pq[i], qq[i], rq[i], j)
         has = counts > 0
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
-        mx = np.maximum.reduceat(lk, starts)
-        mx_safe = np.where(np.isfinite(mx), mx, 0.0)
-        sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
-        with np.errstate(divide="ignore"):
-            out[has] = mx_safe + np.log(sums)
+        out[has] = _logsumexp_segments(lk, counts)
         return out
 
     def log_pose_density(
@@ -490,12 +485,7 @@ class PoseDensityStack:
             + _log_theta_from_dot(t, dens.kappa, dens._log_c4)
         )
         has = counts > 0
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
-        mx = np.maximum.reduceat(lk, starts)
-        mx_safe = np.where(np.isfinite(mx), mx, 0.0)
-        sums = np.add.reduceat(np.exp(lk - np.repeat(mx_safe, counts[has])), starts)
-        with np.errstate(divide="ignore"):
-            out[has] = mx_safe + np.log(sums) - 1.5 * np.log(2.0 * np.pi * dens.sigma_p**2)
+        out[has] = _logsumexp_segments(lk, counts) - 1.5 * np.log(2.0 * np.pi * dens.sigma_p**2)
         return out
 
 
@@ -505,6 +495,18 @@ def _workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return -1
+
+
+def _logsumexp_segments(values: FloatArray, counts: NDArray[np.intp]) -> FloatArray:
+    """log sum exp over consecutive segments of `values` of lengths `counts`, for
+    the non-empty segments only (a ball query's kernels per pose, flattened)."""
+    has = counts > 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
+    mx = np.maximum.reduceat(values, starts)
+    mx_safe = np.where(np.isfinite(mx), mx, 0.0)
+    sums = np.add.reduceat(np.exp(values - np.repeat(mx_safe, counts[has])), starts)
+    with np.errstate(divide="ignore"):
+        return np.asarray(mx_safe + np.log(sums))
 
 
 def _logsumexp_rows(a: FloatArray) -> FloatArray:
