@@ -17,10 +17,10 @@ points against link volumes.
 
 A support plane (the table the object stands on) can be added: a hand point
 below it has depth (p0 - x) . n, with no distance cut-off, penalised with
-plane_beta instead of beta. Why: as cloud points
-the table only stopped a finger within max_distance of its surface, so the
-optimiser pushed grasps 2 cm through it, where nothing counted any more, and
-the arm could then not reach them.
+plane_beta instead of beta. Why: as cloud points the table only stopped a
+finger within max_distance of its surface, so the optimiser pushed grasps 2 cm
+through it, where nothing counted any more, and the arm could then not reach
+them.
 """
 
 from __future__ import annotations
@@ -104,9 +104,7 @@ class SoftCollisionModel:
         self._table_cache: (
             tuple[FloatArray, float, FloatArray, NDArray[np.int32], FloatArray] | None
         ) = None
-        self._links_cache: (
-            tuple[HandModel, list[tuple[int, FloatArray, FloatArray, float]]] | None
-        ) = None
+        self._links_cache: tuple[HandModel, list[_LinkPoints]] | None = None
 
     @classmethod
     def from_features(cls, features: SurfaceFeatures, **kwargs: Any) -> SoftCollisionModel:

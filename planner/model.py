@@ -397,7 +397,7 @@ def plan_grasps(
         pts = np.asarray(support, dtype=np.float64).reshape(-1, 3)
         up = np.broadcast_to(np.asarray(support_normal, dtype=np.float64), pts.shape)
         plane = None
-        if pts.shape[0] and np.isfinite(pts).all():
+        if pts.shape[0]:  # (non-finite points: SoftCollisionModel raises)
             n0 = up[0] / np.linalg.norm(up[0])
             plane = (float(np.median(pts @ n0)) * n0, n0)
         settings["collision"] = SoftCollisionModel(
