@@ -9,9 +9,10 @@ on the objects of the "train" scene (sim/data/objects_train.txt, upright), the
 queries on the objects of the "test" set in the "grasp" scene, table cropped
 (points 5 mm above the top, in the workspace grown by 8 cm). With "synthetic",
 ellipsoids seen from the same camera. The demonstrated hand poses are synthetic:
-the palm top-down over the object, 2 cm above its top, a random yaw and RP angle,
-and each finger closed along a fixed flexion profile until it first comes within
-2 mm of the cloud (what a tendon closing on the object does, kinematically).
+the open hand top-down over the object (a random yaw and RP angle), brought down
+as far as its approach clears the object and the table, and each finger closed
+along a fixed flexion profile until it first comes within 2 mm of the cloud
+(what a tendon closing on the object does, kinematically).
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_FINGERS, N_FLEXION, N_JOINTS, 
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.contact_model import ContactModelError
 from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.enclosure import EnclosureCheck
 from rpgrip.planner.grasp_optimisation import OptimisationReport, generate_grasps
 from rpgrip.planner.hand import HandModel
 from rpgrip.planner.model import learn_model, plan_grasps
+from rpgrip.sim.scenes import TABLE_TOP_Z
 
 FloatArray = NDArray[np.float64]
 
@@ -77,7 +80,6 @@ def _pin_one_core() -> dict[str, Any]:
 
 
 def _crop(cloud: FloatArray) -> FloatArray:
-    from rpgrip.sim.scenes import TABLE_TOP_Z
     from rpgrip.sim.world import workspace_region
 
     (x0, x1), (y0, y1) = workspace_region(0.08)
@@ -97,6 +99,18 @@ def sim_cloud(scene: str, spec: Any, seed: int) -> tuple[FloatArray, FloatArray,
         cam = np.asarray(w.camera.calibrated_pose.position, dtype=np.float64)
         name = w.objects()[0].name
     return cloud, cam, name
+
+
+def table_support(cloud: FloatArray) -> FloatArray:
+    """The table around an object's footprint as the planner's support points: a
+    grid at the table top (the table the camera sees, without its noise)."""
+    from rpgrip.planner.execution import SUPPORT_MARGIN, SUPPORT_SPACING
+
+    lo = cloud[:, :2].min(axis=0) - SUPPORT_MARGIN
+    hi = cloud[:, :2].max(axis=0) + SUPPORT_MARGIN
+    xs, ys = (np.arange(a, b, SUPPORT_SPACING) for a, b in zip(lo, hi, strict=True))
+    gx, gy = np.meshgrid(xs, ys)
+    return np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, TABLE_TOP_Z)])
 
 
 def synthetic_cloud(seed: int) -> tuple[FloatArray, FloatArray, str]:
@@ -119,16 +133,29 @@ def synthetic_cloud(seed: int) -> tuple[FloatArray, FloatArray, str]:
 def synthetic_hand_pose(
     cloud: FloatArray, hand: HandModel, rng: np.random.Generator
 ) -> tuple[FloatArray, FloatArray]:
-    """A top-down demonstration pose (h_w, h_c) over `cloud`, fingers closed to contact."""
+    """A top-down demonstration pose (h_w, h_c) over `cloud`, as an operator brings
+    the open hand down: as low as its approach clears the object (the enclosure
+    check's sweep) with the fingertips 5 mm above the table, then each finger
+    closed to first contact."""
     h_w = np.eye(4)
     h_w[:3, :3] = (
         Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)) * Rotation.from_euler("x", np.pi)
     ).as_matrix()
-    h_w[:3, 3] = [*np.median(cloud[:, :2], axis=0), cloud[:, 2].max() + 0.02]
-    pts = cloud[rng.permutation(len(cloud))[:3000]]
     a = np.linspace(0.0, 1.0, 41)
     h_c = np.zeros((a.size, N_JOINTS))
     h_c[:, :N_RP] = rng.uniform(0.0, 90.0 * DEG, size=N_RP)
+    check = EnclosureCheck(cloud, plane=((0.0, 0.0, TABLE_TOP_Z), (0.0, 0.0, 1.0)))
+    top = float(cloud[:, 2].max())
+    heights = np.arange(top + check.reach, top + 0.02, -0.002)
+    heights = heights[heights >= TABLE_TOP_Z + 0.005 + check.reach]
+    poses = np.repeat(h_w[None], heights.size, axis=0)
+    poses[:, :3, 3] = [*np.median(cloud[:, :2], axis=0), 0.0]
+    poses[:, 2, 3] = heights
+    clear = check.intrusion(poses, h_c[0]) <= check.max_intrusion
+    # The lowest height from which the hand came down clear all the way.
+    k = int(np.argmin(clear)) - 1 if not clear.all() else heights.size - 1
+    h_w = poses[max(0, k)]
+    pts = cloud[rng.permutation(len(cloud))[:3000]]
     flex = _OPEN + a[:, None] * (_SHUT - _OPEN)
     for m in range(N_FINGERS):
         s = N_RP + m * N_FLEXION
@@ -161,7 +188,7 @@ def _training(source: str, seed: int, hand: HandModel) -> list[Demonstration]:
         h_w, h_c = synthetic_hand_pose(cloud, hand, rng)
         demo = Demonstration(cloud, cam, h_w, h_c, MOTOR, name)
         try:  # keep demonstrations whose hand touches the object
-            learn_model([demo], optimise=False)
+            learn_model([demo], optimise=False, support_height=TABLE_TOP_Z)
         except ContactModelError:
             continue
         demos.append(demo)
@@ -181,8 +208,9 @@ def _recall(model: Any, demos: list[Demonstration], seed: int, settings: dict[st
     rows = []
     for k, d in enumerate(demos):
         out = plan_grasps(
-            model, d.cloud, camera=d.camera, rng=np.random.default_rng(seed + 500 + k), **settings
-        )
+            model, d.cloud, camera=d.camera, support=table_support(d.cloud),
+            rng=np.random.default_rng(seed + 500 + k), **settings,
+        )  # fmt: skip
         mine = [c for c in out if c.grasp == k]
         dp, ang = _pose_error(mine[0].h_w, d.h_w) if mine else (None, None)
         rows.append(
@@ -229,7 +257,7 @@ def bench_planner(
     pin = _pin_one_core()
     hand = HandModel.from_spec(DEFAULT_SPEC)
     demos = _training(source, seed, hand)
-    model, _ = learn_model(demos, optimise=False, seed=seed)
+    model, _ = learn_model(demos, optimise=False, seed=seed, support_height=TABLE_TOP_Z)
     from rpgrip.sim.objects import object_set
 
     tests = object_set("test")
@@ -242,8 +270,9 @@ def bench_planner(
         rep = OptimisationReport()
         c0, t0 = time.process_time(), time.perf_counter()
         out = plan_grasps(
-            model, cloud, camera=cam, rng=np.random.default_rng(seed + i), report=rep, **opts
-        )
+            model, cloud, camera=cam, support=table_support(cloud),
+            rng=np.random.default_rng(seed + i), report=rep, **opts,
+        )  # fmt: skip
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         rows.append(
             {

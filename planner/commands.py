@@ -40,6 +40,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         seed=args.seed,
         report_dir=args.report,
         files=[Path(p).name for p in args.demos],
+        support_height=None if args.no_support else args.support_height,
     )
     out = model.save(args.out)
     links = sum(len(g.contacts.models) for g in model.grasps)
@@ -118,6 +119,14 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     )
     learn.add_argument("--seed", type=int, default=0)
     learn.add_argument("--report", help="folder for the Fig. 10 report (JSON + PNG)")
+    learn.add_argument(
+        "--support-height", type=float, default=0.0, metavar="Z",
+        help="world height (m) of the table the demonstrated objects stood on: each "
+             "grasp keeps how deep its object sat between the fingers (default 0)",
+    )  # fmt: skip
+    learn.add_argument(
+        "--no-support", action="store_true", help="learn no enclosure depth (no table known)"
+    )
     learn.set_defaults(func=_cmd_learn)
 
     plan = sub.add_parser("plan", help="ranked grasps for a test object's point cloud")

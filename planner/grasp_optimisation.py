@@ -11,24 +11,26 @@ query densities Q_i (eq. 5) of its links are built; then
    Q_i), and h_c ~ C^g; the wrist is h_w = s_i (palm_T_i(h_c))^-1;
 2. the objective (log of the product of eq. 6)
 
-       J(h_w, h_c) = [ sum_i max(log Q_i(h_w o palm_T_i(h_c)), floor_i)
-                       + log C^g(h_c) + log W(h_w, h_c) ] * n_mean / n_g
+       J(h_w, h_c) = sum_i max(log Q_i(h_w o palm_T_i(h_c)), floor_i)
+                     + log C^g(h_c) + log W(h_w, h_c)
 
    (floor_i: far below any kernel's peak, so a link off its density costs a
    bounded amount instead of -inf, and annealing moves can still recover).
-   n_g, the number of links grasp g has contact models for (n_mean: its mean over
-   the grasps), makes J the log of the product's geometric mean per link, in the
-   units of an average grasp: eq. 6 compares samples of one grasp,
-   but ranked across grasps the raw product favours whichever grasp has the
-   most modelled links (each log Q_i of a touching link is positive), so a
-   five-link envelope outranked every pinch on every object, its own
-   demonstrated cloud included. Within one grasp the order is eq. 6's;
+   Ranked across grasps, the product favours grasps with more modelled links
+   (each log Q_i of a touching link is positive): an envelope matches the top
+   of almost any object. The enclosure rule below, not a rescaling of J, is
+   what stops an envelope (or a pinch) from being placed over an object;
 3. staged simulated annealing over all samples at once (numpy batches):
    Metropolis moves of h_w position, h_w orientation (about the palm origin)
    and h_c, with a temperature and step sizes falling geometrically; at the end
    of each stage only the best `keep` fraction (by the best state each sample
    has reached) goes on. The best score over the stages is monotone;
 4. rank, optional arm feasibility filter (h_w) -> bool, the top K.
+
+With an enclosure check (`rpgrip.planner.enclosure`), samples are constrained:
+the open hand's approach must not land a finger on the object, and a grasp whose
+demonstration set an enclosure depth must take the object as deep between the
+open fingers as the demonstration did, or the closing fingers pass over it.
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import GraspContactModels, learn_contact_models
 from rpgrip.planner.density import PoseDensityStack
+from rpgrip.planner.enclosure import DEFAULT_TOLERANCE as DEFAULT_ENCLOSURE_TOLERANCE
+from rpgrip.planner.enclosure import EnclosureCheck
 from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.features import SurfaceFeatures
 from rpgrip.planner.hand import HandModel
@@ -78,6 +82,7 @@ DEFAULT_STEPS = 20  # annealing steps per stage
 DEFAULT_KEEP = 0.1  # top fraction kept per stage (Golem: top 10 %)
 DEFAULT_TOP_K = 10
 DEFAULT_COLLISION_SPACING = 0.015  # m, hand surface points for the collision term
+_UNENCLOSED_PENALTY = 1e9  # ranks a sample breaking the enclosure rule after all that keep it
 DEFAULT_HALVE_EVERY: int | None = 5  # successive halving in a stage (generate_grasps): 2x fewer
 # stage-1 evaluations; best objective on the bench queries 27.0 vs 26.9 without
 FLOOR_MARGIN = 30.0  # nats below the lowest sampled kernel peak: floor of a link term
@@ -144,12 +149,15 @@ class ConfigurationModel:
 
 @dataclass(frozen=True)
 class TrainedGrasp:
-    """One learned grasp: contact models, C^g, the motor command, a name."""
+    """One learned grasp: contact models, C^g, the motor command, a name, and how
+    deep the object sat between the open fingers in its demonstration
+    (`rpgrip.planner.enclosure`; None: no depth rule)."""
 
     contacts: GraspContactModels
     config: ConfigurationModel
     motor: MotorCommand
     name: str = "grasp"
+    enclosure: float | None = None  # m
 
 
 def learn_grasp(
@@ -183,7 +191,7 @@ class GraspCandidate:
     log_collision: float
     link_log_q: dict[str, float]
     motor: MotorCommand
-    score: float = float("nan")  # what the ranking used: log_likelihood per modelled link
+    enclosure: float = float("nan")  # m, its enclosure depth (nan: not checked)
 
 
 @dataclass
@@ -198,6 +206,7 @@ class OptimisationReport:
     seed_best: float = -np.inf
     query_seconds: float = 0.0
     features_seconds: float = 0.0  # set by `model.plan_grasps`
+    enclosing: int = -1  # final samples meeting the enclosure rule (-1: no rule given)
 
     @property
     def evaluations(self) -> int:
@@ -300,14 +309,10 @@ class _Objective:
             config[sel] = self.grasps[gi].config.log_likelihood(h_c[sel])
         contact = self.contact(g, links)
         coll = np.zeros(m)
-        counts = self.q_valid.sum(axis=1)
-        # n_mean / n_g: per link, scaled back to the grasps' mean link count, so one
-        # grasp alone is scored (and annealed, at the same temperatures) as before.
-        per_link = counts[counts > 0].mean() / np.maximum(1, counts[g])
         if self.collision is not None:
             rows = np.arange(m)
             if reject_below is not None:
-                part = (contact + config) * per_link
+                part = contact + config
                 # A margin for rounding: skip only clear rejections.
                 skip = part < reject_below - 1e-9 * (1.0 + np.abs(reject_below))
                 coll[skip] = -np.inf
@@ -315,7 +320,7 @@ class _Objective:
             if rows.size:
                 pen = self.collision.link_penalties_fast(self.collision_hand, links[rows])
                 coll[rows] = -self.collision.gamma * pen.sum(axis=-1)
-        return (contact + config + coll) * per_link, contact, config, coll
+        return contact + config + coll, contact, config, coll
 
     def link_terms(self, gi: int, h_w: FloatArray, h_c: FloatArray) -> dict[str, float]:
         links = self.hand.world_link_poses(h_w[None], h_c[None])[0]
@@ -351,6 +356,8 @@ def generate_grasps(
     collision_spacing: float = DEFAULT_COLLISION_SPACING,
     report: OptimisationReport | None = None,
     halve_every: int | None = DEFAULT_HALVE_EVERY,
+    enclosure: EnclosureCheck | None = None,
+    enclosure_tolerance: float = DEFAULT_ENCLOSURE_TOLERANCE,
 ) -> list[GraspCandidate]:
     """Ranked grasps (best first, at most top_k) for a test object's features.
 
@@ -361,6 +368,12 @@ def generate_grasps(
     stage but the last, after each `halve_every` steps only the better half (by
     the best state reached) goes on, never fewer than the stage keeps at its end
     (successive halving: hopeless samples stop costing steps); None: off.
+    enclosure: the object cloud's check; then a sample is returned only if its open
+    hand's approach cuts the seen surface at most `enclosure.max_intrusion` and,
+    for a grasp that learned an enclosure depth, it reaches that depth less
+    `enclosure_tolerance` (m): one that meets the rule may not anneal out of it,
+    and in every ranking one that does not comes after all that do (a
+    constraint, like arm reach: eq. 6's values are unchanged).
     """
     if not grasps:
         raise GraspOptimisationError("no trained grasps given")
@@ -437,6 +450,27 @@ def generate_grasps(
     score = obj.terms(g, h_w, h_c)[0]
     rep.seed_best = float(score.max())
     best_w, best_c, best_s = h_w.copy(), h_c.copy(), score.copy()
+    # The enclosure rule: per grasp the least depth (-inf: none), per sample
+    # whether its current and its best state meet it.
+    need = np.array(
+        [-np.inf if tg.enclosure is None else tg.enclosure - enclosure_tolerance for tg in grasps]
+    )
+    ruled = enclosure is not None
+
+    def encloses(gi: NDArray[np.intp], poses: FloatArray, cfg: FloatArray) -> NDArray[np.bool_]:
+        if enclosure is None:
+            return np.ones(gi.shape[0], dtype=bool)
+        out = enclosure.intrusion(poses, cfg) <= enclosure.max_intrusion
+        deep = np.isfinite(need[gi]) & out
+        if deep.any():
+            out[deep] = enclosure.depth(poses[deep]) >= need[gi[deep]]
+        return out
+
+    def rank_key(s_: FloatArray, ok_: NDArray[np.bool_]) -> FloatArray:
+        return np.where(ok_, s_, s_ - _UNENCLOSED_PENALTY)
+
+    ok = encloses(g, h_w, h_c)
+    best_ok = ok.copy()
     total_steps = max(1, stages * steps)
     k_step = 0
 
@@ -450,9 +484,10 @@ def generate_grasps(
             if halve_every and stage < stages - 1 and step and step % halve_every == 0:
                 half = max(n_keep, (g.shape[0] + 1) // 2)
                 if half < g.shape[0]:
-                    order = np.argsort(-best_s, kind="stable")[:half]
+                    order = np.argsort(-rank_key(best_s, best_ok), kind="stable")[:half]
                     g, h_w, h_c, score = g[order], h_w[order], h_c[order], score[order]
                     best_w, best_c, best_s = best_w[order], best_c[order], best_s[order]
+                    ok, best_ok = ok[order], best_ok[order]
             frac = k_step / max(1, total_steps - 1)
             k_step += 1
             n = g.shape[0]
@@ -475,9 +510,16 @@ def generate_grasps(
             with np.errstate(invalid="ignore", over="ignore"):
                 accept = log_u < (ns - score) / temp
             accept &= np.isfinite(ns)
+            if ruled:
+                moved = np.flatnonzero(accept)
+                new_ok = encloses(g[moved], nw[moved], nc[moved])
+                stays = new_ok | ~ok[moved]  # a sample meeting the rule may not leave it
+                accept[moved[~stays]] = False
+                ok[moved[stays]] = new_ok[stays]
             h_w[accept], h_c[accept], score[accept] = nw[accept], nc[accept], ns[accept]
-            better = score > best_s
+            better = np.where(ok == best_ok, score > best_s, ok)
             best_w[better], best_c[better], best_s[better] = h_w[better], h_c[better], score[better]
+            best_ok[better] = ok[better]
         rep.samples.append(n_start)
         rep.steps.append(steps)
         rep.stage_evaluations.append(n_evals)
@@ -485,15 +527,17 @@ def generate_grasps(
         rep.seconds.append(time.perf_counter() - ts)
         ts = time.perf_counter()
         if stage < stages - 1:
-            order = np.argsort(-best_s, kind="stable")[:n_keep]
+            order = np.argsort(-rank_key(best_s, best_ok), kind="stable")[:n_keep]
             g, best_w, best_c, best_s = g[order], best_w[order], best_c[order], best_s[order]
-            h_w, h_c, score = best_w.copy(), best_c.copy(), best_s.copy()
+            best_ok = best_ok[order]
+            h_w, h_c, score, ok = best_w.copy(), best_c.copy(), best_s.copy(), best_ok.copy()
 
-    order = np.argsort(-best_s, kind="stable")
+    rep.enclosing = int(best_ok.sum()) if ruled else -1  # final samples meeting the rule
+    order = np.argsort(-rank_key(best_s, best_ok), kind="stable")
     out: list[GraspCandidate] = []
-    tot, con, cfg, coll = obj.terms(g, best_w, best_c)
+    _, con, cfg, coll = obj.terms(g, best_w, best_c)
     for i in order:
-        if not np.isfinite(best_s[i]):
+        if not np.isfinite(best_s[i]) or not best_ok[i]:
             continue
         if feasible is not None and not feasible(best_w[i]):
             continue
@@ -505,16 +549,22 @@ def generate_grasps(
                 h_w=best_w[i].copy(),
                 h_c=best_c[i].copy(),
                 log_likelihood=float(con[i] + cfg[i] + coll[i]),
-                score=float(tot[i]),
                 log_contact=float(con[i]),
                 log_config=float(cfg[i]),
                 log_collision=float(coll[i]),
                 link_log_q=obj.link_terms(gi, best_w[i], best_c[i]),
                 motor=grasps[gi].motor,
+                enclosure=float(enclosure.depth(best_w[i])) if enclosure is not None else np.nan,
             )
         )
         if len(out) >= top_k:
             break
+    if not out and ruled and not best_ok.any():
+        raise NoFeasibleGraspError(
+            f"none of the {len(order)} optimised grasps takes the object between the open "
+            "fingers as deep as its demonstration did, or its approach would land a finger "
+            "on the object"
+        )
     if not out:
         raise NoFeasibleGraspError(
             f"none of the {len(order)} optimised grasps is feasible (arm reach / scene "

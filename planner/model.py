@@ -16,6 +16,7 @@ other-gripper file raises `ModelFileError` (`ModelGripperMismatchError`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from rpgrip.planner.contact_model import (
 )
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.density import ObjectDensity
+from rpgrip.planner.enclosure import EnclosureCheck, demonstration_enclosure
 from rpgrip.planner.errors import DensityError, PlannerError
 from rpgrip.planner.features import (
     DEFAULT_RADIUS,
@@ -177,6 +179,7 @@ def _grasp_meta(g: TrainedGrasp) -> dict[str, Any]:
     return {
         "name": g.name,
         "motor": _motor_meta(g.motor),
+        "enclosure": g.enclosure,
         "missing": list(g.contacts.missing),
         "models": [
             {
@@ -225,7 +228,16 @@ def _grasp_from(i: int, gm: dict[str, Any], data: dict[str, Any]) -> TrainedGras
     for a in (config.mean, config.sigma, config.lower, config.upper):
         if a.shape != (14,) or not np.isfinite(a).all():
             raise ModelError(f"grasp {i}: C^g arrays must be 14 finite numbers")
-    return TrainedGrasp(contacts, config, _motor_from(gm["motor"]), str(gm["name"]))
+    enclosure = gm.get("enclosure")  # absent in models saved before the rule
+    if enclosure is not None and not np.isfinite(enclosure):
+        raise ModelError(f"grasp {i}: enclosure depth must be finite or null, got {enclosure}")
+    return TrainedGrasp(
+        contacts,
+        config,
+        _motor_from(gm["motor"]),
+        str(gm["name"]),
+        None if enclosure is None else float(enclosure),
+    )
 
 
 # --- learning and planning -------------------------------------------------------------
@@ -255,8 +267,7 @@ def demonstration_features(
 
 
 # A grasp holds by opposition: a demonstration whose contact models sit on one
-# finger alone (the others off the seen surface) matches any surface patch, and
-# ranked per link (eq. 6 as generate_grasps scores it) it would win everywhere.
+# finger alone (the others off the seen surface) matches any surface patch.
 OPPOSITION_FINGERS = 2
 RP_CONFIG_SIGMA = 1.0 * DEG  # rad: an RP setting is chosen, not a compliance
 
@@ -284,6 +295,7 @@ def learn_model(
     radius: float = DEFAULT_RADIUS,
     skip_no_contact: bool = False,
     min_fingers: int = 1,
+    support_height: float | None = None,
 ) -> tuple[GraspModel, list[KinaestheticResult]]:
     """One trained grasp per demonstration (its cloud is the object's cloud).
 
@@ -296,6 +308,10 @@ def learn_model(
     min_fingers: a demonstration with contact models on fewer fingers is refused
     (NoContactError; skipped with skip_no_contact). The paper sets no such rule
     (1); the experiment asks for opposition (`OPPOSITION_FINGERS`).
+    support_height: the world height of the surface the demonstrated objects stood
+    on (normal +z); each grasp then keeps its demonstration's enclosure depth
+    (`rpgrip.planner.enclosure`), which planning with a support holds it to.
+    None: no depth rule.
     Returns the model and the optimisation results ([] without `optimise`)."""
     if not demos:
         raise ModelError("no demonstrations given: learning needs at least one")
@@ -330,6 +346,10 @@ def learn_model(
                 raise
             skipped.append({"name": name, "object": d.object_name, "reason": str(exc)})
             continue
+        if support_height is not None:
+            plane = ((0.0, 0.0, float(support_height)), (0.0, 0.0, 1.0))
+            depth = demonstration_enclosure(d.cloud, h_w, plane=plane, spec=spec)
+            grasp = dataclasses.replace(grasp, enclosure=depth)
         fingers = {m.name.split("_")[0] for m in grasp.contacts.models if m.name != "palm"}
         if len(fingers) < min_fingers:
             links = ", ".join(m.name for m in grasp.contacts.models)
@@ -359,6 +379,7 @@ def learn_model(
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "skipped": skipped,
         "min_fingers": int(min_fingers),
+        "support_height": None if support_height is None else float(support_height),
     }
     model = GraspModel(tuple(grasps), spec.name, tuple(sources), bool(optimise), learner)
     return model, results
@@ -382,7 +403,9 @@ def plan_grasps(
     from `camera` (3,): its surface features, then eq. 6 (`generate_grasps`;
     `settings` passes its optimiser options). `support`: points (M,3) of the
     surface the object stands on (normal `support_normal`), for the collision
-    term only. `report.features_seconds` is set."""
+    term (its plane) and the enclosure rule (`rpgrip.planner.enclosure`: the
+    open hand's approach clears the object, each grasp reaches as deep as its
+    demonstration). `report.features_seconds` is set."""
     if model.gripper != spec.name:
         raise ModelError(f"the model is for gripper {model.gripper!r}, not {spec.name!r}")
     t0 = time.perf_counter()
@@ -390,19 +413,22 @@ def plan_grasps(
     if report is not None:
         report.features_seconds = time.perf_counter() - t0
     if support is not None:
-        # The surface the object stands on joins the soft collision term (eq. 7),
-        # not the features: fingers must not go through the table, nor grasp it.
-        # Its points stop a finger near it; the plane through them (at their
-        # median height) stops one at any depth.
+        # The surface the object stands on joins the soft collision term (eq. 7)
+        # as the plane through its points (at their median height), not the
+        # features: fingers must not go through the table, nor grasp it. The
+        # plane stops a finger at any depth; the points themselves would add
+        # nothing on a flat table but cost (a third of the annealing's time).
         pts = np.asarray(support, dtype=np.float64).reshape(-1, 3)
-        up = np.broadcast_to(np.asarray(support_normal, dtype=np.float64), pts.shape)
         plane = None
         if pts.shape[0]:  # (non-finite points: SoftCollisionModel raises)
-            n0 = up[0] / np.linalg.norm(up[0])
+            n0 = np.asarray(support_normal, dtype=np.float64)
+            n0 = n0 / np.linalg.norm(n0)
             plane = (float(np.median(pts @ n0)) * n0, n0)
-        settings["collision"] = SoftCollisionModel(
-            np.vstack([feats.p, pts]), np.vstack([feats.normals, up]), plane=plane
-        )
+        if plane is not None:
+            settings["collision"] = SoftCollisionModel(feats.p, feats.normals, plane=plane)
+            # The enclosure rule needs the support: the demonstrations' depths
+            # were measured against theirs.
+            settings.setdefault("enclosure", EnclosureCheck(cloud, plane=plane, spec=spec))
     return generate_grasps(
         model.grasps,
         feats,
@@ -428,12 +454,12 @@ def candidates_to_json(candidates: Sequence[GraspCandidate]) -> list[dict[str, A
             "name": c.name,
             "h_w": [[float(v) for v in row] for row in np.asarray(c.h_w)],
             "h_c": [float(v) for v in c.h_c],
-            "score": _finite(c.score),
             "log_likelihood": _finite(c.log_likelihood),
             "log_contact": _finite(c.log_contact),
             "log_config": _finite(c.log_config),
             "log_collision": _finite(c.log_collision),
             "link_log_q": {n: _finite(v) for n, v in c.link_log_q.items()},
+            "enclosure": _finite(c.enclosure),
             "motor": _motor_meta(c.motor),
         }
         for k, c in enumerate(candidates)

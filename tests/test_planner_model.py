@@ -122,3 +122,30 @@ def test_plan_on_the_moved_object_returns_the_demonstrated_grasp(model: GraspMod
     assert len(js) == len(out) and js[0]["name"] == model.grasps[0].name
     assert np.allclose(js[0]["h_w"], out[0].h_w) and len(js[0]["h_c"]) == 14
     assert set(js[0]["link_log_q"]) == {m.name for m in model.grasps[0].contacts.models}
+
+
+def test_enclosure_depth_is_learned_saved_and_checked(tmp_path: Path) -> None:
+    """With the support's height each grasp keeps its demonstration's enclosure
+    depth; it survives a round trip, a file from before the rule loads without
+    one, and a non-finite one is refused."""
+    from rpgrip.planner.enclosure import demonstration_enclosure
+
+    ruled = learn_model([_demo()], optimise=False, support_height=0.0)[0]
+    plane = ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    want = demonstration_enclosure(ellipsoid_cloud(), np.eye(4), plane=plane)
+    assert want is not None and ruled.grasps[0].enclosure == pytest.approx(want)
+    assert ruled.learner["support_height"] == 0.0
+    back = GraspModel.load(ruled.save(tmp_path / "ruled.npz"))
+    assert back.grasps[0].enclosure == ruled.grasps[0].enclosure
+    assert learn_model([_demo()], optimise=False)[0].grasps[0].enclosure is None
+    meta = ruled.metadata()
+    for g in meta["grasps"]:
+        del g["enclosure"]
+    old = tmp_path / "old.npz"
+    np.savez(old, meta=np.array(json.dumps(meta)), **ruled.arrays())
+    assert GraspModel.load(old).grasps[0].enclosure is None
+    meta["grasps"][0]["enclosure"] = float("nan")
+    bad = tmp_path / "nan.npz"
+    np.savez(bad, meta=np.array(json.dumps(meta)), **ruled.arrays())
+    with pytest.raises(ModelFileError, match="enclosure"):
+        GraspModel.load(bad)

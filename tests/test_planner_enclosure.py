@@ -1,0 +1,232 @@
+"""The enclosure depth of a hand pose (how far the open fingertips pass the middle
+of the object part between them) and the planner's rule built on it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from planner_objects import CAMERA, ellipsoid_cloud
+from scipy.spatial.transform import Rotation
+
+from rpgrip.host.spec import DEFAULT_SPEC
+from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.planner.enclosure import (
+    DEFAULT_TOLERANCE,
+    EnclosureCheck,
+    EnclosureError,
+    demonstration_enclosure,
+    open_reach,
+)
+from rpgrip.planner.features import compute_features
+from rpgrip.planner.grasp_optimisation import (
+    NoFeasibleGraspError,
+    OptimisationReport,
+    generate_grasps,
+    learn_grasp,
+)
+from rpgrip.planner.hand import HandModel
+
+TABLE = ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+EYE = np.array([0.40, 0.20, 0.45])  # the cell's camera: looking down at about 43 deg
+MOTOR = MotorCommand(travel_m={1: 0.012, 2: 0.010, 3: 0.010}, current_a={1: 0.6, 2: 0.4, 3: 0.4})
+FAST = dict(n_samples=400, stages=3, steps=10, query_kernels=1500)
+
+
+def _seen(p: np.ndarray, outward: np.ndarray) -> np.ndarray:
+    """Points facing the camera and above the table crop (5 mm), as a single view."""
+    keep = (np.einsum("ij,ij->i", outward, EYE - p) > 0) & (p[:, 2] > 0.005)
+    return p[keep]
+
+
+def _sphere(radius: float = 0.033, n: int = 20000) -> np.ndarray:
+    d = np.random.default_rng(0).normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return _seen(np.array([0.0, 0.0, radius]) + radius * d, d)
+
+
+def _box(size: tuple[float, float, float] = (0.08, 0.06, 0.03), step: float = 0.002) -> np.ndarray:
+    """The faces of a box standing on the table, centred on the z axis."""
+    h = np.asarray(size) / 2
+    pts, nrm = [], []
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        gu, gv = np.meshgrid(np.arange(-h[u], h[u], step), np.arange(-h[v], h[v], step))
+        for sign in (-1.0, 1.0):
+            p = np.zeros((gu.size, 3))
+            p[:, u], p[:, v], p[:, axis] = gu.ravel(), gv.ravel(), sign * h[axis]
+            n = np.zeros_like(p)
+            n[:, axis] = sign
+            pts.append(p)
+            nrm.append(n)
+    p = np.concatenate(pts) + np.array([0.0, 0.0, h[2]])
+    return _seen(p, np.concatenate(nrm))
+
+
+def _top_down(point: np.ndarray, depth: float, tilt_deg: float = 0.0) -> np.ndarray:
+    """The palm looking down (+z world -z) with `point` `depth` along its axis,
+    tilted about world x by `tilt_deg`."""
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("x", 180.0 + tilt_deg, degrees=True).as_matrix()
+    pose[:3, 3] = point - depth * pose[:3, 2]
+    return pose
+
+
+def test_open_reach_is_the_straight_finger() -> None:
+    assert open_reach() == pytest.approx(sum(DEFAULT_SPEC.link_lengths), abs=1e-9)
+
+
+def test_sphere_depth_is_how_far_the_tips_pass_its_centre() -> None:
+    """A single view of a ball on the table: the plane stands in for its unseen
+    lower half, so the middle is the centre; 10 mm higher is 10 mm less."""
+    check = EnclosureCheck(_sphere(), plane=TABLE)
+    centre = np.array([0.0, 0.0, 0.033])
+    reach = open_reach()
+    for d in (0.120, 0.135, 0.150):
+        assert check.depth(_top_down(centre, d)) == pytest.approx(reach - d, abs=0.003)
+    # Tilted, the axis meets the table far beyond the ball: its width stands in.
+    assert check.depth(_top_down(centre, 0.135, tilt_deg=40.0)) == pytest.approx(
+        reach - 0.135, abs=0.006
+    )
+    batch = np.stack([_top_down(centre, d) for d in (0.120, 0.130)])
+    depths = check.depth(batch)
+    assert depths.shape == (2,) and depths[0] - depths[1] == pytest.approx(0.010, abs=0.002)
+
+
+def test_flat_box_middle_is_half_its_height() -> None:
+    """Fingertips level with a 30 mm box's top stop 15 mm short of its middle."""
+    check = EnclosureCheck(_box(), plane=TABLE)
+    top = np.array([0.0, 0.0, 0.030])
+    reach = open_reach()
+    assert check.depth(_top_down(top, reach)) == pytest.approx(-0.015, abs=0.002)
+    assert check.depth(_top_down(top, reach - 0.020)) == pytest.approx(0.005, abs=0.002)
+
+
+def test_nothing_between_the_fingers_is_minus_infinity() -> None:
+    check = EnclosureCheck(_sphere(), plane=TABLE)
+    assert check.depth(_top_down(np.array([0.2, 0.0, 0.033]), 0.13)) == -np.inf
+    # Behind the palm does not count either.
+    assert check.depth(_top_down(np.array([0.0, 0.0, 0.033]), -0.05)) == -np.inf
+
+
+def test_bad_input_is_refused() -> None:
+    with pytest.raises(EnclosureError):
+        EnclosureCheck(np.zeros((0, 3)))
+    with pytest.raises(EnclosureError):
+        EnclosureCheck(np.array([[0.0, 0.0, np.nan]]))
+    with pytest.raises(EnclosureError):
+        EnclosureCheck(_sphere(), plane=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+
+
+def test_big_clouds_are_thinned() -> None:
+    check = EnclosureCheck(np.random.default_rng(1).uniform(-0.1, 0.1, size=(50000, 3)))
+    assert 0 < check.points.shape[0] <= 500
+
+
+def test_the_rule_holds_for_every_returned_grasp() -> None:
+    """A grasp that learned an enclosure depth is only returned as deep, less the
+    tolerance; one asking for the impossible leaves nothing, with its own reason."""
+    hand = HandModel.from_spec()
+    cloud = ellipsoid_cloud(20000)
+    feats = compute_features(cloud, CAMERA)
+    check = EnclosureCheck(cloud)
+    demo_depth = demonstration_enclosure(cloud, np.eye(4))
+    assert demo_depth is not None and np.isfinite(demo_depth)
+    plain = learn_grasp(feats, np.eye(4), np.zeros(14), hand, MOTOR, name="thumb-pad")
+    # Deeper than the demonstration by 15 mm: the rule has to move the grasp in.
+    ruled = dataclasses.replace(plain, enclosure=demo_depth + 0.015)
+    rep = OptimisationReport()
+    out = generate_grasps(
+        [ruled], feats, hand, np.random.default_rng(3), enclosure=check, report=rep, **FAST
+    )
+    assert rep.enclosing >= 1
+    need = demo_depth + 0.015 - DEFAULT_TOLERANCE
+    depths = check.depth(np.stack([c.h_w for c in out]))
+    assert np.all(depths >= need - 1e-12), depths
+    assert [c.enclosure for c in out] == pytest.approx(list(depths))
+    # Without the rule the same search returns shallower grasps.
+    free = generate_grasps([plain], feats, hand, np.random.default_rng(3), **FAST)
+    assert np.isnan(free[0].enclosure)
+    assert check.depth(free[0].h_w) < need
+    with pytest.raises(NoFeasibleGraspError, match="as deep"):
+        generate_grasps(
+            [dataclasses.replace(plain, enclosure=1.0)],
+            feats,
+            hand,
+            np.random.default_rng(3),
+            enclosure=check,
+            **FAST,
+        )
+
+
+def test_a_grasp_without_a_depth_is_held_to_the_approach_only() -> None:
+    hand = HandModel.from_spec()
+    cloud = ellipsoid_cloud(20000)
+    feats = compute_features(cloud, CAMERA)
+    check = EnclosureCheck(cloud)
+    plain = learn_grasp(feats, np.eye(4), np.zeros(14), hand, MOTOR, name="thumb-pad")
+    rep = OptimisationReport()
+    out = generate_grasps(
+        [plain], feats, hand, np.random.default_rng(3), enclosure=check, report=rep, **FAST
+    )
+    assert rep.enclosing >= 1 and out
+    cuts = check.intrusion(np.stack([c.h_w for c in out]), np.stack([c.h_c for c in out]))
+    assert np.all(cuts <= check.max_intrusion)
+    assert all(np.isfinite(c.enclosure) for c in out)
+    rep_free = OptimisationReport()
+    generate_grasps([plain], feats, hand, np.random.default_rng(3), report=rep_free, **FAST)
+    assert rep_free.enclosing == -1
+
+
+def test_sweep_intrusion_of_the_open_fingers() -> None:
+    """Coming down centred on a ball narrower than the open hand touches nothing;
+    one wider than the finger circle is cut into; moved so a finger comes down on
+    top of it, the cut is the finger's half thickness or more."""
+    check = EnclosureCheck(_sphere(0.025), plane=TABLE)
+    centre = np.array([0.0, 0.0, 0.025])
+    hc = np.zeros(14)
+    assert check.intrusion(_top_down(centre, 0.13), hc) == pytest.approx(0.0, abs=1e-9)
+    wide = EnclosureCheck(_sphere(0.034), plane=TABLE)
+    cut = wide.intrusion(_top_down(np.array([0.0, 0.0, 0.034]), 0.13), hc)
+    assert 0.0 < cut < wide.max_intrusion
+    # The thumb (finger 0) sits at +x of the palm; the palm looks down with its x
+    # along world x: shift the hand so the thumb comes down on the ball's top.
+    on_top = _top_down(centre, 0.13)
+    on_top[:3, 3] -= [DEFAULT_SPEC.palm_radius, 0.0, 0.0]
+    assert check.intrusion(on_top, hc) >= check.max_intrusion
+    # Above the fingertips nothing is hit (the hand stops short of the ball).
+    assert check.intrusion(_top_down(centre, 0.2), hc) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_plan_on_a_table_keeps_the_demonstrated_depth() -> None:
+    """The pipeline's path: a demonstration on an object on the table (learned with
+    the table's height), planned again on the same view with the table as the
+    support. Every candidate meets the rule, the demonstrated grasp comes back,
+    and support points that are not finite are refused, typed."""
+    from planner_objects import pose_error
+
+    from rpgrip.planner.bench import MOTOR as BENCH_MOTOR
+    from rpgrip.planner.bench import synthetic_cloud, synthetic_hand_pose, table_support
+    from rpgrip.planner.demonstration import Demonstration
+    from rpgrip.planner.errors import PlannerError
+    from rpgrip.planner.model import learn_model, plan_grasps
+
+    hand = HandModel.from_spec()
+    cloud, cam, name = synthetic_cloud(3)  # a demonstration touching with two fingers
+    h_w, h_c = synthetic_hand_pose(cloud, hand, np.random.default_rng(3))
+    demo = Demonstration(cloud, cam, h_w, h_c, BENCH_MOTOR, name)
+    model = learn_model([demo], optimise=False, support_height=0.0)[0]
+    need = model.grasps[0].enclosure
+    assert need is not None
+    support = table_support(cloud)
+    out = plan_grasps(
+        model, cloud, camera=cam, support=support, rng=np.random.default_rng(8), top_k=5, **FAST
+    )
+    assert all(c.enclosure >= need - DEFAULT_TOLERANCE - 1e-12 for c in out)
+    dp, _ = pose_error(out[0].h_w, h_w)
+    assert dp < 0.015, dp
+    bad = support.copy()
+    bad[0, 2] = np.nan
+    with pytest.raises(PlannerError):
+        plan_grasps(model, cloud, camera=cam, support=bad, rng=np.random.default_rng(8), **FAST)
