@@ -600,19 +600,49 @@ class Arm:
     ) -> None:
         self.driver = driver
         self.model = model or ArmModel()
-        self.obstacles = list(obstacles)
+        self.scene = list(obstacles)
+        self.target: Obstacle | None = None
         self.margin = margin
         self.planner_name = planner
-        self.checker = CollisionChecker(self.model, self.obstacles, h_c=h_c, margin=margin)
-        self.planner = MotionPlanner(self.checker, planner=planner, limits=limits)
+        self._h_c = None if h_c is None else np.asarray(h_c, dtype=float).copy()
+        self._limits = limits
+        self._build()
         self.rng = np.random.default_rng(0)
+
+    @property
+    def obstacles(self) -> list[Obstacle]:
+        """What every motion avoids: the cell's bodies and the target, if one is set."""
+        return self.scene + ([self.target] if self.target is not None else [])
+
+    def _build(self) -> None:
+        self.checker = CollisionChecker(self.model, self.obstacles, h_c=self._h_c,
+                                        margin=self.margin)  # fmt: skip
+        self.planner = MotionPlanner(self.checker, planner=self.planner_name, limits=self._limits)
+        if self.target is None:
+            self.target_checker, self._target_planner = self.checker, self.planner
+        else:
+            self.target_checker = CollisionChecker(self.model, self.scene, h_c=self._h_c,
+                                                   margin=self.margin)  # fmt: skip
+            self._target_planner = MotionPlanner(
+                self.target_checker, planner=self.planner_name, limits=self._limits
+            )
 
     def set_hand(self, h_c: ArrayLike) -> None:
         """The gripper's joints for the next plans (its links are checked as they are)."""
-        self.checker = CollisionChecker(self.model, self.obstacles, h_c=h_c, margin=self.margin)
-        self.planner = MotionPlanner(
-            self.checker, planner=self.planner_name, limits=self.planner.limits
-        )
+        self._h_c = np.asarray(h_c, dtype=float).copy()
+        self._limits = self.planner.limits
+        self._build()
+
+    def set_target(self, target: Obstacle | None) -> None:
+        """The object about to be grasped (a box round its cloud), or None. Every
+        motion avoids it (the transits, the reconfiguration's moves: an arm that
+        swings through it knocks it away), except those that reach into it: the
+        straight line onto the grasp and the lift holding it (`move_line(...,
+        into_target=True)`); `target_checker` is the checker without it (for the
+        grasp pose's IK)."""
+        self.target = target
+        self._limits = self.planner.limits
+        self._build()
 
     @property
     def q(self) -> FloatArray:
@@ -656,20 +686,25 @@ class Arm:
     def move_to(self, target: ArrayLike, *, timeout: float = 1.0) -> ExecutionReport:
         return self.execute(self.plan_to(target, timeout=timeout))
 
-    def move_line(self, pose: ArrayLike, *, frame: str = GRASP_FRAME) -> ExecutionReport:
-        """A straight Cartesian line of `frame` to `pose`."""
-        return self.execute(self.planner.cartesian(self.q, pose, frame=frame))
+    def move_line(
+        self, pose: ArrayLike, *, frame: str = GRASP_FRAME, into_target: bool = False
+    ) -> ExecutionReport:
+        """A straight Cartesian line of `frame` to `pose`; `into_target`: the target
+        (`set_target`) is not an obstacle for it (the hand reaches round it)."""
+        planner = self._target_planner if into_target else self.planner
+        return self.execute(planner.cartesian(self.q, pose, frame=frame))
 
     def approach(
         self, grasp_pose: ArrayLike, pregrasp_offset: float = 0.10
     ) -> list[ExecutionReport]:
         """Plan to the pre-grasp (`pregrasp_offset` m back along the palm normal,
-        the grasp frame's -z), then a straight line onto the grasp pose."""
+        the grasp frame's -z) round the target, then a straight line onto the grasp
+        pose (where the hand meets the target)."""
         grasp = np.asarray(grasp_pose, dtype=float)
         pre = grasp.copy()
         pre[:3, 3] = grasp[:3, 3] - pregrasp_offset * grasp[:3, 2]
         first = self.move_to(pre)
-        return [first, self.move_line(grasp)]
+        return [first, self.move_line(grasp, into_target=True)]
 
 
 __all__ = [

@@ -4,7 +4,9 @@ the simulator (it talks only to an `Arm`, a `Gripper` and a point cloud).
 The steps of one grasp (paper section V.B):
 
 1. `capture_object_cloud`: the arm out of the camera's view (`CAPTURE_Q`), the
-   single-view cloud cropped to the workspace above the table;
+   single-view cloud cropped to the workspace above the table; the box round it
+   (`object_obstacle`) becomes the arm's target (`Arm.set_target`), which every
+   transit then avoids;
 2. (planning: `rpgrip.planner.model.plan_grasps`);
 3. `choose_grasp`: the first ranked candidate the arm can reach, collision-free,
    both at the grasp and at its pre-grasp, with the open hand at the grasp's
@@ -35,7 +37,7 @@ from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
 from rpgrip.host.spec import GRASP_FRAME, N_JOINTS, N_RP
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.errors import EmptyCloudError, PlannerError
-from rpgrip.sim.scenes import TABLE_TOP_Z
+from rpgrip.sim.scenes import TABLE_TOP_Z, Obstacle, Pose
 
 FloatArray = NDArray[np.float64]
 
@@ -51,6 +53,7 @@ MIN_OBJECT_POINTS = 50
 SUPPORT_MARGIN = 0.08  # m around the object's footprint: as far as the fingers reach out
 SUPPORT_SPACING = 0.005  # m
 PREGRASP_OFFSET = 0.10  # m back along the palm normal
+TARGET_MARGIN = 0.01  # m round the object's cloud that the arm's transits keep clear
 LIFT_HEIGHT = 0.12  # m; a trial counts 10 cm, the margin covers sagging in the grip
 
 
@@ -108,6 +111,27 @@ def support_patch(
         return np.zeros((0, 3))
     _, first = np.unique(np.floor(patch / spacing).astype(np.int64), axis=0, return_index=True)
     return np.asarray(patch[np.sort(first)])
+
+
+def object_obstacle(
+    object_cloud: ArrayLike, margin: float = TARGET_MARGIN, name: str = "target"
+) -> Obstacle:
+    """The object about to be grasped as an obstacle for the arm's transits: the
+    box round its cloud, grown by `margin` (its unseen back, the cloud's noise)
+    and reaching down to the table top."""
+    pts = np.asarray(object_cloud, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if pts.shape[0] == 0:
+        raise EmptyCloudError("no finite object points to build the target obstacle from")
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    lo[2] = min(lo[2], TABLE_TOP_Z)
+    size, mid = hi - lo, (lo + hi) / 2
+    return Obstacle(
+        name,
+        "box",
+        (float(size[0]), float(size[1]), float(size[2])),
+        Pose((float(mid[0]), float(mid[1]), float(mid[2]))),
+    )
 
 
 def grip_command(gripper: Gripper, effort: float, travel: float = 1.0) -> MotorCommand:
@@ -175,7 +199,7 @@ def reachable(arm: Arm, h_w: ArrayLike, h_c: ArrayLike) -> Reachability:
         try:
             q_pre = arm.solve_ik(pregrasp_pose(pose))
             q_grasp = arm.model.ik(
-                pose, GRASP_FRAME, seed=q_pre, accept=arm.checker.is_valid, restarts=3
+                pose, GRASP_FRAME, seed=q_pre, accept=arm.target_checker.is_valid, restarts=3
             )
         except PlanningFailed as exc:
             last = exc
@@ -238,7 +262,7 @@ def lifted(arm: Arm, gripper: Gripper, height: float = LIFT_HEIGHT) -> Iterator[
     pose = arm.model.frame_pose(GRASP_FRAME, arm.q)
     with gripper.holding():
         try:
-            arm.move_line(lifted_pose(pose, height))
+            arm.move_line(lifted_pose(pose, height), into_target=True)
         except (PlanningFailed, ExecutionFailed) as exc:
             raise GraspExecutionError(f"lift: {exc}", "lift failed") from exc
         yield
@@ -258,6 +282,7 @@ __all__ = [
     "grip_command",
     "lifted",
     "lifted_pose",
+    "object_obstacle",
     "open_hand",
     "pregrasp_pose",
     "reachable",

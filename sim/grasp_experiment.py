@@ -108,6 +108,7 @@ class TrialResult:
     grasp_name: str = ""
     rank: int | None = None  # its rank among the planner's candidates
     candidates: int = 0
+    enclosure_mm: float | None = None  # its open fingertips past the object's middle
     rp_target_deg: list[float] = field(default_factory=list)
     rp_before_deg: list[float] = field(default_factory=list)
     reconfigured: bool = False
@@ -142,6 +143,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         approach_and_grip,
         capture_object_cloud,
         choose_grasp,
+        object_obstacle,
         support_patch,
     )
     from rpgrip.planner.grasp_optimisation import NoFeasibleGraspError
@@ -178,6 +180,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                     cloud = capture_object_cloud(raw)
                     table = support_patch(raw, cloud)
                     camera = sim.camera_position()
+                    arm.set_target(object_obstacle(cloud))
                 with stage("plan"):
                     candidates = plan_grasps(
                         model, cloud, camera=camera, support=table,
@@ -188,6 +191,8 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                     rank, reach = choose_grasp(arm, candidates)
                 chosen = candidates[rank]
                 res.rank, res.grasp, res.grasp_name = rank, int(chosen.grasp), chosen.name
+                if np.isfinite(chosen.enclosure):
+                    res.enclosure_mm = round(chosen.enclosure * 1000, 1)
                 res.raised_mm = round(reach.lift * 1000, 1)
                 rp_now = gripper.joint_state().h_c[:2]
                 res.rp_before_deg = [round(float(v), 1) for v in np.degrees(rp_now)]
@@ -409,6 +414,7 @@ def learn_models(
     """The model sets from the recorded demonstrations -> {set name: model path}."""
     from rpgrip.planner.demonstration import Demonstration
     from rpgrip.planner.model import OPPOSITION_FINGERS, learn_model
+    from rpgrip.sim.scenes import TABLE_TOP_Z
 
     paths = [r["path"] for r in records if r.get("path")]
     if not paths:
@@ -423,7 +429,7 @@ def learn_models(
         model, _ = learn_model(
             demos, optimise=m == "optimised", seed=config.seed, names=names, files=paths,
             report_dir=config.work_dir / "kinaesthetic" if m == "optimised" else None,
-            skip_no_contact=True, min_fingers=OPPOSITION_FINGERS,
+            skip_no_contact=True, min_fingers=OPPOSITION_FINGERS, support_height=TABLE_TOP_Z,
         )  # fmt: skip
         for k in model.learner.get("skipped", []):
             log(f"  {m}: {k['name']} left out: {k['reason']}")

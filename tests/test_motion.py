@@ -28,6 +28,7 @@ from rpgrip.host.motion import (
 )
 from rpgrip.host.motion_bench import random_free_configuration
 from rpgrip.host.spec import GRASP_FRAME
+from rpgrip.planner.errors import PlannerError
 from rpgrip.sim.scenes import get_scene, scene_obstacles
 from rpgrip.sim.simulator import HOME_Q, SimOptions, Simulator
 
@@ -225,3 +226,26 @@ def test_vectorised_positions_match_the_trajectory(planner: MotionPlanner):
     t = np.concatenate([np.linspace(-0.1, traj.duration + 0.1, 777), traj.times])
     expected = np.array([traj.sample(float(x))[0] for x in t])
     assert np.allclose(trajectory_positions(traj, t), expected, atol=1e-12)
+
+
+def test_the_target_is_avoided_on_transits_but_not_reached_into(arm: ArmModel):
+    """With a target set (the box round the object's cloud), a hand pose inside it
+    is refused by the transit checker and accepted by the target checker (the line
+    in, the grasp's IK, the lift); cleared, both are the scene's checker again."""
+    from rpgrip.planner.execution import object_obstacle
+
+    motion = Arm(None, model=arm, obstacles=OBSTACLES)  # type: ignore[arg-type]
+    cloud = np.random.default_rng(0).uniform([0.0, -0.05, 0.01], [0.05, 0.0, 0.06], (500, 3))
+    target = object_obstacle(cloud)
+    assert target.shape == "box" and target.size[2] == pytest.approx(0.07, abs=5e-4)
+    motion.set_target(target)
+    assert motion.obstacles[-1] == target and len(motion.obstacles) == len(OBSTACLES) + 1
+    grasp = np.eye(4)
+    grasp[:3, :3] = np.diag([1.0, -1.0, -1.0])  # palm down, fingers 14 cm below it
+    grasp[:3, 3] = [0.025, -0.025, 0.17]  # the open fingertips inside the box
+    q_in = arm.ik(grasp, GRASP_FRAME, seed=np.array(HOME_Q), accept=motion.target_checker.is_valid)
+    assert not motion.checker.is_valid(q_in) and motion.target_checker.is_valid(q_in)
+    motion.set_target(None)
+    assert motion.target_checker is motion.checker and motion.checker.is_valid(q_in)
+    with pytest.raises(PlannerError):
+        object_obstacle(np.full((3, 3), np.nan))
