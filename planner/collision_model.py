@@ -58,6 +58,18 @@ class CollisionModelError(PlannerError):
     """The collision model cannot be built or evaluated with the given arguments."""
 
 
+def unit_plane(
+    plane: tuple[ArrayLike, ArrayLike], error: type[PlannerError]
+) -> tuple[FloatArray, FloatArray]:
+    """A support plane given as (a point on it, its normal) -> (point, unit normal);
+    `error` if either is not finite or the normal is zero."""
+    p0, n0 = (np.asarray(v, dtype=np.float64).reshape(3) for v in plane)
+    norm = float(np.linalg.norm(n0))
+    if not (np.isfinite(p0).all() and np.isfinite(n0).all() and norm > 0):
+        raise error(f"the support plane must be finite, got {plane!r}")
+    return p0, n0 / norm
+
+
 class SoftCollisionModel:
     """Penetration penalties of hand points against one cloud (points, normals)."""
 
@@ -92,11 +104,7 @@ class SoftCollisionModel:
         self.plane: tuple[FloatArray, FloatArray] | None = None
         self.plane_beta = float(plane_beta)
         if plane is not None:
-            p0, n0 = (np.asarray(v, dtype=np.float64).reshape(3) for v in plane)
-            norm = float(np.linalg.norm(n0))
-            if not (np.isfinite(p0).all() and np.isfinite(n0).all() and norm > 0):
-                raise CollisionModelError(f"the support plane must be finite, got {plane!r}")
-            self.plane = (p0, n0 / norm)
+            self.plane = unit_plane(plane, CollisionModelError)
         self._tree = cKDTree(p, leafsize=_LEAFSIZE)
         self.grid_cell = DEFAULT_GRID_CELL
         self._grid_cache: tuple[FloatArray, float, NDArray[np.intp]] | None = None

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.finger_kinematics import finger_link_poses
 from rpgrip.host.spec import DEFAULT_SPEC, N_FINGERS, N_JOINTS, N_RP, GripperSpec
+from rpgrip.planner.collision_model import unit_plane
 from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.hand import HandModel
 
@@ -99,11 +100,7 @@ class EnclosureCheck:
         self.points = pts[np.sort(first)]
         self.plane: tuple[FloatArray, FloatArray] | None = None
         if plane is not None:
-            p0, n0 = (np.asarray(v, dtype=np.float64).reshape(3) for v in plane)
-            norm = float(np.linalg.norm(n0))
-            if not (np.isfinite(p0).all() and np.isfinite(n0).all() and norm > 0):
-                raise EnclosureError(f"the support plane must be finite, got {plane!r}")
-            self.plane = (p0, n0 / norm)
+            self.plane = unit_plane(plane, EnclosureError)
         self.spec = spec
         self.reach = open_reach(spec)
         self.radius = float(spec.palm_radius)
