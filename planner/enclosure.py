@@ -68,7 +68,7 @@ def open_reach(spec: GripperSpec = DEFAULT_SPEC) -> float:
     poses = hand.link_poses(np.zeros(N_JOINTS))
     tips = [
         poses[hand.link_index(f"f{m}_l4")] @ np.array([0.0, 0.0, spec.link_lengths[-1], 1.0])
-        for m in range(3)
+        for m in range(N_FINGERS)
     ]
     return float(max(t[2] for t in tips))
 
