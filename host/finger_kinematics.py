@@ -25,32 +25,6 @@ from rpgrip.host.spec import (
 )
 
 
-def rot_z(angle: np.ndarray) -> np.ndarray:
-    """Rotations about z, (..., 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.zeros((*np.shape(angle), 3, 3))
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
-    out[..., 2, 2] = 1.0
-    return out
-
-
-def rot_y(angle: np.ndarray) -> np.ndarray:
-    """Rotations about y, (..., 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.zeros((*np.shape(angle), 3, 3))
-    out[..., 0, 0], out[..., 0, 2], out[..., 2, 0], out[..., 2, 2] = c, s, -s, c
-    out[..., 1, 1] = 1.0
-    return out
-
-
-def homogeneous(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    out = np.zeros((*rot.shape[:-2], 4, 4))
-    out[..., :3, :3] = rot
-    out[..., :3, 3] = trans
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def finger_link_poses(finger: int, h_c: np.ndarray, spec: GripperSpec = DEFAULT_SPEC) -> np.ndarray:
     """palmMlink for links 0..4 of `finger`: h_c (..., 14) -> (..., 5, 4, 4).
 
