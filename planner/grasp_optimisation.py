@@ -455,7 +455,6 @@ def generate_grasps(
     need = np.array(
         [-np.inf if tg.enclosure is None else tg.enclosure - enclosure_tolerance for tg in grasps]
     )
-    ruled = enclosure is not None
 
     def encloses(gi: NDArray[np.intp], poses: FloatArray, cfg: FloatArray) -> NDArray[np.bool_]:
         if enclosure is None:
@@ -510,7 +509,7 @@ def generate_grasps(
             with np.errstate(invalid="ignore", over="ignore"):
                 accept = log_u < (ns - score) / temp
             accept &= np.isfinite(ns)
-            if ruled:
+            if enclosure is not None:
                 moved = np.flatnonzero(accept)
                 new_ok = encloses(g[moved], nw[moved], nc[moved])
                 stays = new_ok | ~ok[moved]  # a sample meeting the rule may not leave it
@@ -532,7 +531,9 @@ def generate_grasps(
             best_ok = best_ok[order]
             h_w, h_c, score, ok = best_w.copy(), best_c.copy(), best_s.copy(), best_ok.copy()
 
-    rep.enclosing = int(best_ok.sum()) if ruled else -1  # final samples meeting the rule
+    rep.enclosing = (
+        int(best_ok.sum()) if enclosure is not None else -1
+    )  # final samples meeting the rule
     order = np.argsort(-rank_key(best_s, best_ok), kind="stable")
     out: list[GraspCandidate] = []
     _, con, cfg, coll = obj.terms(g, best_w, best_c)
@@ -559,7 +560,7 @@ def generate_grasps(
         )
         if len(out) >= top_k:
             break
-    if not out and ruled and not best_ok.any():
+    if not out and enclosure is not None and not best_ok.any():
         raise NoFeasibleGraspError(
             f"none of the {len(order)} optimised grasps takes the object between the open "
             "fingers as deep as its demonstration did, or its approach would land a finger "
