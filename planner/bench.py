@@ -41,6 +41,9 @@ FloatArray = NDArray[np.float64]
 
 N_GRASPS = 8
 MOTOR = MotorCommand(travel_m={1: 0.012, 2: 0.010, 3: 0.010}, current_a={1: 0.6, 2: 0.4, 3: 0.4})
+# An operator keeps the open fingertips this much above the least clearance
+# the planner allows, rather than scraping the table.
+DEMO_MARGIN = 0.002  # m
 # Flexion profile of a closing finger, a in [0, 1]: joints 1..4 (rad).
 _OPEN = np.array([0.0, -30.0, 0.0, 0.0]) * DEG
 _SHUT = np.array([70.0, 50.0, 60.0, 40.0]) * DEG
@@ -135,8 +138,8 @@ def synthetic_hand_pose(
 ) -> tuple[FloatArray, FloatArray]:
     """A top-down demonstration pose (h_w, h_c) over `cloud`, as an operator brings
     the open hand down: as low as its approach clears the object (the enclosure
-    check's sweep) with the fingertips 5 mm above the table, then each finger
-    closed to first contact."""
+    check's sweep), the fingertips `DEMO_MARGIN` above the least clearance the
+    planner keeps (`min_clearance`), then each finger closed to first contact."""
     h_w = np.eye(4)
     h_w[:3, :3] = (
         Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)) * Rotation.from_euler("x", np.pi)
@@ -147,7 +150,7 @@ def synthetic_hand_pose(
     check = EnclosureCheck(cloud, plane=((0.0, 0.0, TABLE_TOP_Z), (0.0, 0.0, 1.0)))
     top = float(cloud[:, 2].max())
     heights = np.arange(top + check.reach, top + 0.02, -0.002)
-    heights = heights[heights >= TABLE_TOP_Z + 0.005 + check.reach]
+    heights = heights[heights >= TABLE_TOP_Z + check.min_clearance + DEMO_MARGIN + check.reach]
     poses = np.repeat(h_w[None], heights.size, axis=0)
     poses[:, :3, 3] = [*np.median(cloud[:, :2], axis=0), 0.0]
     poses[:, 2, 3] = heights

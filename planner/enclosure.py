@@ -37,6 +37,13 @@ than half its thickness, a finger is pushed aside and slides down the object's
 side (the four-bar's backstop yields); deeper, it lands on the object and pushes
 it away before the grip. A planned grasp may intrude at most `max_intrusion`
 (half the link thickness).
+
+And the open hand must end above the support: its clearance is the height of
+its lowest point (any link box) over the support plane. The planner scores the
+closed posture, whose fingertips curl up; the open fingers are straight and
+longer, so a pose whose closed hand clears the table may sink the open one into
+it, and the arm must then raise the grasp, which closes the fingers above a flat
+object. A planned grasp keeps at least `min_clearance`.
 """
 
 from __future__ import annotations
@@ -55,6 +62,9 @@ FloatArray = NDArray[np.float64]
 DEFAULT_VOXEL = 0.006  # m: the cloud is thinned to one point per cell for the check
 MAX_POINTS = 500  # the cell doubles until at most this many points are left (speed)
 DEFAULT_TOLERANCE = 0.002  # m a planned grasp may sit shallower than its demonstration
+# The open hand's least clearance over the support (m): the arm's collision
+# margin (5 mm) and 1 mm for the support plane estimated from the cloud.
+DEFAULT_CLEARANCE = 0.006
 _CHUNK_POINTS = 2_000_000  # poses x points per numpy block (memory bound)
 
 
@@ -106,6 +116,8 @@ class EnclosureCheck:
         self.radius = float(spec.palm_radius)
         self.half_section = 0.5 * np.array([spec.body.link_thickness, spec.body.link_width])
         self.max_intrusion = 0.5 * float(spec.body.link_thickness)
+        self.min_clearance = DEFAULT_CLEARANCE
+        self.hand = HandModel.from_spec(spec)
 
     def depth(self, h_w: ArrayLike) -> FloatArray:
         """Enclosure depth (m) of wrist poses h_w (..., 4, 4) -> (...)."""
@@ -131,6 +143,27 @@ class EnclosureCheck:
         for s in range(0, hw.shape[0], step):
             out[s : s + step] = self._intrusion(hw[s : s + step], hc[s : s + step])
         return out.reshape(lead)
+
+    def clearance(self, h_w: ArrayLike, h_c: ArrayLike) -> FloatArray:
+        """Height (m) of the open hand's lowest point over the support plane at
+        wrist poses h_w (..., 4, 4) and the RP setting of h_c (..., 14) -> (...);
+        +inf without a plane."""
+        hw = np.asarray(h_w, dtype=np.float64)
+        lead = hw.shape[:-2]
+        if self.plane is None:
+            return np.full(lead, np.inf)
+        hc = np.broadcast_to(np.asarray(h_c, dtype=np.float64), (*lead, N_JOINTS))
+        open_hc = np.zeros(hc.shape)
+        open_hc[..., :N_RP] = hc[..., :N_RP]
+        links = hw[..., None, :, :] @ self.hand.link_poses(open_hc)  # (..., L, 4, 4)
+        p0, n0 = self.plane
+        axes = np.einsum("...ji,j->...i", links[..., :3, :3], n0)  # the normal in link frames
+        lowest = (
+            links[..., :3, 3] @ n0
+            + np.einsum("...li,li->...l", axes, self.hand.centres)
+            - np.einsum("...li,li->...l", np.abs(axes), self.hand.half_extents)
+        )
+        return np.asarray(lowest.min(axis=-1) - float(p0 @ n0))
 
     def _intrusion(self, hw: FloatArray, hc: FloatArray) -> FloatArray:
         local = self._local(hw)
@@ -194,6 +227,7 @@ def demonstration_enclosure(
 
 
 __all__ = [
+    "DEFAULT_CLEARANCE",
     "DEFAULT_TOLERANCE",
     "EnclosureCheck",
     "EnclosureError",

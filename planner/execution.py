@@ -13,8 +13,9 @@ The steps of one grasp (paper section V.B):
    RP setting;
 4. RP reconfiguration against the fixture when the current RP angles are off
    (`rpgrip.planner.reconfigure`);
-5. `approach_and_grip`: OMPL + Ruckig to the pre-grasp, a straight line onto
-   the grasp, the learned motor command; the RP joints must latch;
+5. `approach_open` (OMPL + Ruckig to the pre-grasp, a straight line onto the
+   grasp), then `grip` (the learned motor command; the RP joints must latch):
+   together `approach_and_grip`;
 6. `lift`: 10 cm straight up with the gripper holding (the SDK refuses to lift
    with an unlocked RP joint).
 
@@ -228,6 +229,31 @@ def choose_grasp(arm: Arm, candidates: Sequence[object]) -> tuple[int, Reachabil
     )
 
 
+def approach_open(
+    arm: Arm, h_w: ArrayLike, h_c: ArrayLike, *, offset: float = PREGRASP_OFFSET
+) -> None:
+    """Plan and move to the pre-grasp with the hand open at `h_c`'s RP setting,
+    then the straight line onto the grasp pose `h_w`."""
+    arm.set_hand(open_hand(h_c))
+    try:
+        arm.approach(np.asarray(h_w, dtype=float), offset)
+    except (PlanningFailed, ExecutionFailed) as exc:
+        raise GraspExecutionError(f"approach: {exc}", "approach failed") from exc
+
+
+def grip(gripper: Gripper, motor: MotorCommand, *, timeout: float = 6.0) -> dict[int, str]:
+    """Close with the learned motor command; the RP joints must latch. Returns
+    the per-finger verdicts."""
+    verdict = gripper.grasp(motor, timeout=timeout)
+    locked = gripper.rp_locked
+    if not all(locked.values()):
+        raise GraspExecutionError(
+            f"RP joints not latched after the grip: {locked} (verdict {verdict})",
+            "RP not locked",
+        )
+    return verdict
+
+
 def approach_and_grip(
     arm: Arm,
     gripper: Gripper,
@@ -238,21 +264,9 @@ def approach_and_grip(
     offset: float = PREGRASP_OFFSET,
     grip_timeout: float = 6.0,
 ) -> dict[int, str]:
-    """Plan and move to the pre-grasp, the straight line in, then the motor
-    command; the RP joints must latch. Returns the per-finger verdicts."""
-    arm.set_hand(open_hand(h_c))
-    try:
-        arm.approach(np.asarray(h_w, dtype=float), offset)
-    except (PlanningFailed, ExecutionFailed) as exc:
-        raise GraspExecutionError(f"approach: {exc}", "approach failed") from exc
-    verdict = gripper.grasp(motor, timeout=grip_timeout)
-    locked = gripper.rp_locked
-    if not all(locked.values()):
-        raise GraspExecutionError(
-            f"RP joints not latched after the grip: {locked} (verdict {verdict})",
-            "RP not locked",
-        )
-    return verdict
+    """`approach_open`, then `grip`. Returns the per-finger verdicts."""
+    approach_open(arm, h_w, h_c, offset=offset)
+    return grip(gripper, motor, timeout=grip_timeout)
 
 
 @contextlib.contextmanager
@@ -277,8 +291,10 @@ __all__ = [
     "PlannerError",
     "Reachability",
     "approach_and_grip",
+    "approach_open",
     "capture_object_cloud",
     "choose_grasp",
+    "grip",
     "grip_command",
     "lifted",
     "lifted_pose",

@@ -192,6 +192,8 @@ class GraspCandidate:
     link_log_q: dict[str, float]
     motor: MotorCommand
     enclosure: float = float("nan")  # m, its enclosure depth (nan: not checked)
+    intrusion: float = float("nan")  # m, its open hand's sweep cut into the seen surface
+    clearance: float = float("nan")  # m, its open hand over the support (inf: none known)
 
 
 @dataclass
@@ -369,7 +371,8 @@ def generate_grasps(
     the best state reached) goes on, never fewer than the stage keeps at its end
     (successive halving: hopeless samples stop costing steps); None: off.
     enclosure: the object cloud's check; then a sample is returned only if its open
-    hand's approach cuts the seen surface at most `enclosure.max_intrusion` and,
+    hand's approach cuts the seen surface at most `enclosure.max_intrusion`, it
+    ends at least `enclosure.min_clearance` above the support and,
     for a grasp that learned an enclosure depth, it reaches that depth less
     `enclosure_tolerance` (m): one that meets the rule may not anneal out of it,
     and in every ranking one that does not comes after all that do (a
@@ -460,6 +463,7 @@ def generate_grasps(
         if enclosure is None:
             return np.ones(gi.shape[0], dtype=bool)
         out = enclosure.intrusion(poses, cfg) <= enclosure.max_intrusion
+        out &= enclosure.clearance(poses, cfg) >= enclosure.min_clearance
         deep = np.isfinite(need[gi]) & out
         if deep.any():
             out[deep] = enclosure.depth(poses[deep]) >= need[gi[deep]]
@@ -535,13 +539,24 @@ def generate_grasps(
         int(best_ok.sum()) if enclosure is not None else -1
     )  # final samples meeting the rule
     order = np.argsort(-rank_key(best_s, best_ok), kind="stable")
-    out: list[GraspCandidate] = []
     _, con, cfg, coll = obj.terms(g, best_w, best_c)
+    kept: list[int] = []
     for i in order:
+        if len(kept) >= top_k:
+            break
         if not np.isfinite(best_s[i]) or not best_ok[i]:
             continue
         if feasible is not None and not feasible(best_w[i]):
             continue
+        kept.append(int(i))
+    depth = cut = clear = np.full(len(kept), np.nan)
+    if enclosure is not None and kept:
+        # The returned grasps' open-hand figures, in one vectorised call each.
+        depth = enclosure.depth(best_w[kept])
+        cut = enclosure.intrusion(best_w[kept], best_c[kept])
+        clear = enclosure.clearance(best_w[kept], best_c[kept])
+    out: list[GraspCandidate] = []
+    for k, i in enumerate(kept):
         gi = int(g[i])
         out.append(
             GraspCandidate(
@@ -555,16 +570,16 @@ def generate_grasps(
                 log_collision=float(coll[i]),
                 link_log_q=obj.link_terms(gi, best_w[i], best_c[i]),
                 motor=grasps[gi].motor,
-                enclosure=float(enclosure.depth(best_w[i])) if enclosure is not None else np.nan,
+                enclosure=float(depth[k]),
+                intrusion=float(cut[k]),
+                clearance=float(clear[k]),
             )
         )
-        if len(out) >= top_k:
-            break
     if not out and enclosure is not None and not best_ok.any():
         raise NoFeasibleGraspError(
             f"none of the {len(order)} optimised grasps takes the object between the open "
-            "fingers as deep as its demonstration did, or its approach would land a finger "
-            "on the object"
+            "fingers as deep as its demonstration did: its approach would land a finger "
+            "on the object or sink the open hand into the support"
         )
     if not out:
         raise NoFeasibleGraspError(

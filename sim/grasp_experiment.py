@@ -109,12 +109,15 @@ class TrialResult:
     rank: int | None = None  # its rank among the planner's candidates
     candidates: int = 0
     enclosure_mm: float | None = None  # its open fingertips past the object's middle
+    intrusion_mm: float | None = None  # its open fingers' sweep into the seen surface
+    clearance_mm: float | None = None  # its open hand over the table, as planned
     rp_target_deg: list[float] = field(default_factory=list)
     rp_before_deg: list[float] = field(default_factory=list)
     reconfigured: bool = False
     raised_mm: float = 0.0  # the grasp raised to clear the table with the open hand
     lifted_cm: float = 0.0
-    pushed_on_approach_cm: float = 0.0
+    pushed_on_approach_cm: float = 0.0  # before the lift: the line in and the grip
+    pushed_on_line_cm: float = 0.0  # by the open hand on the line in, before the grip
     seconds: dict[str, float] = field(default_factory=dict)
     snapshots: list[str] = field(default_factory=list)
 
@@ -140,9 +143,10 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from rpgrip.planner.execution import (
         CAPTURE_Q,
         GraspExecutionError,
-        approach_and_grip,
+        approach_open,
         capture_object_cloud,
         choose_grasp,
+        grip,
         object_obstacle,
         support_patch,
     )
@@ -191,8 +195,13 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                     rank, reach = choose_grasp(arm, candidates)
                 chosen = candidates[rank]
                 res.rank, res.grasp, res.grasp_name = rank, int(chosen.grasp), chosen.name
-                if np.isfinite(chosen.enclosure):
-                    res.enclosure_mm = round(chosen.enclosure * 1000, 1)
+                for field_name, value in (
+                    ("enclosure_mm", chosen.enclosure),
+                    ("intrusion_mm", chosen.intrusion),
+                    ("clearance_mm", chosen.clearance),
+                ):
+                    if np.isfinite(value):
+                        setattr(res, field_name, round(value * 1000, 1))
                 res.raised_mm = round(reach.lift * 1000, 1)
                 rp_now = gripper.joint_state().h_c[:2]
                 res.rp_before_deg = [round(float(v), 1) for v in np.degrees(rp_now)]
@@ -208,7 +217,11 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                             ) from exc
                 start = sim.object_centre(name)
                 with stage("approach_grip"):
-                    approach_and_grip(arm, gripper, reach.pose, chosen.h_c, chosen.motor)
+                    approach_open(arm, reach.pose, chosen.h_c)
+                    res.pushed_on_line_cm = round(
+                        float(np.linalg.norm(sim.object_centre(name) - start)) * 100, 2
+                    )
+                    grip(gripper, chosen.motor)
                 pushed = float(np.linalg.norm(sim.object_centre(name) - start))
                 res.pushed_on_approach_cm = round(pushed * 100, 2)
                 if snap is not None:

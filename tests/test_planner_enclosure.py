@@ -199,6 +199,43 @@ def test_sweep_intrusion_of_the_open_fingers() -> None:
     assert check.intrusion(_top_down(centre, 0.2), hc) == pytest.approx(0.0, abs=1e-9)
 
 
+def test_open_hand_clearance_over_the_support() -> None:
+    """The lowest point of the open hand over the support plane: straight down it
+    is the palm's height less the finger; tilted, a fingertip corner dips lower;
+    below the plane it is negative; without a plane, unlimited."""
+    check = EnclosureCheck(_sphere(0.025), plane=TABLE)
+    hc = np.zeros(14)
+    down = _top_down(np.zeros(3), 0.2)  # the palm 0.2 m above the table
+    assert check.clearance(down, hc) == pytest.approx(0.2 - open_reach(), abs=1e-9)
+    tilted = _top_down(np.zeros(3), 0.2, tilt_deg=20.0)
+    assert check.clearance(tilted, hc) < 0.2 - open_reach() * np.cos(np.radians(20.0))
+    sunk = _top_down(np.zeros(3), 0.1)
+    assert check.clearance(sunk, hc) == pytest.approx(0.1 - open_reach(), abs=1e-9)
+    both = check.clearance(np.stack([down, sunk]), np.stack([hc, hc]))
+    assert both.shape == (2,) and both[1] < 0.0 < both[0]
+    assert EnclosureCheck(_sphere(0.025)).clearance(down, hc) == np.inf
+
+
+def test_every_returned_grasp_clears_the_support_with_the_open_hand() -> None:
+    """A support just under the best unconstrained grasp's open fingertips: with
+    the check, that grasp is not returned and every one that is clears it."""
+    hand = HandModel.from_spec()
+    cloud = ellipsoid_cloud(20000)
+    feats = compute_features(cloud, CAMERA)
+    plain = learn_grasp(feats, np.eye(4), np.zeros(14), hand, MOTOR, name="thumb-pad")
+    free = generate_grasps(
+        [plain], feats, hand, np.random.default_rng(3), enclosure=EnclosureCheck(cloud), **FAST
+    )
+    probe = EnclosureCheck(cloud, plane=TABLE)
+    lowest = float(probe.clearance(free[0].h_w, free[0].h_c))
+    plane = ((0.0, 0.0, lowest + 0.003), (0.0, 0.0, 1.0))  # 3 mm into the top grasp's hand
+    check = EnclosureCheck(cloud, plane=plane)
+    out = generate_grasps([plain], feats, hand, np.random.default_rng(3), enclosure=check, **FAST)
+    clear = check.clearance(np.stack([c.h_w for c in out]), np.stack([c.h_c for c in out]))
+    assert np.all(clear >= check.min_clearance), clear
+    assert check.clearance(free[0].h_w, free[0].h_c) < 0.0
+
+
 def test_plan_on_a_table_keeps_the_demonstrated_depth() -> None:
     """The pipeline's path: a demonstration on an object on the table (learned with
     the table's height), planned again on the same view with the table as the
