@@ -24,6 +24,7 @@ while teaching.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import subprocess
@@ -49,6 +50,8 @@ RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfigur
 TRIAL_TIMEOUT = 420.0  # s wall, per trial process
 RECORD_TIMEOUT = 240.0
 CALIBRATE_TIMEOUT = 900.0
+TEACHINGS = 3  # times an operator teaches a grasp that does not hold before giving up
+RETEACH_SEED_STEP = 100  # seed offset per new teaching (seeds are seed*1000 + grasp)
 PUSHED_ON_APPROACH = 0.02  # m: an object moved this much before the grip was hit
 
 
@@ -395,8 +398,38 @@ def record_training(
         bar.update(f"grasp {config.grasps[i]} ({r.get('object', '?')}): {what}")
 
     # An operator repeats a demonstration that broke off (a device error): attempts=2.
-    return run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
-                    attempts=2, on_done=done)  # fmt: skip
+    records = run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
+                       attempts=2, on_done=done)  # fmt: skip
+    # ... and teaches again a grasp that did not hold its object (a new seed: the
+    # object settles, and the sensors read, a little differently), up to TEACHINGS.
+    earlier: dict[int, list[str]] = {i: [] for i in range(len(payloads))}
+    for teaching in range(1, TEACHINGS):
+        again = [i for i, r in enumerate(records) if r.get("path") and not r.get("held")]
+        if not again:
+            break
+        log(
+            f"  teaching again (try {teaching + 1} of {TEACHINGS}): "
+            + ", ".join(f"grasp {config.grasps[i]} ({records[i].get('reason')})" for i in again)
+        )
+        retry = [dict(payloads[i], seed=payloads[i]["seed"] + RETEACH_SEED_STEP * teaching)
+                 for i in again]  # fmt: skip
+        bar = Progress(len(retry), "re-teach")
+        redone = run_jobs("record", retry, workers=config.workers, timeout=RECORD_TIMEOUT,
+                          attempts=2, on_done=functools.partial(_done_of, again, done))  # fmt: skip
+        for i, r in zip(again, redone, strict=True):
+            earlier[i].append(str(records[i].get("reason", "")))
+            if r.get("path"):
+                records[i] = r
+    for i, r in enumerate(records):
+        r["teachings"] = 1 + len(earlier[i])
+        if earlier[i]:
+            r["earlier_teachings"] = earlier[i]
+    return records
+
+
+def _done_of(index: Sequence[int], done: Callable[[int, Any], None], k: int, r: Any) -> None:
+    """`done` for the k-th job of a re-run of the jobs `index`."""
+    done(index[k], r)
 
 
 def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = print) -> str | None:
@@ -429,9 +462,17 @@ def learn_models(
     from rpgrip.planner.model import OPPOSITION_FINGERS, learn_model
     from rpgrip.sim.scenes import TABLE_TOP_Z
 
-    paths = [r["path"] for r in records if r.get("path")]
+    # A demonstration is a grasp that held: one that dropped its object, however
+    # often taught, teaches nothing (records loaded from files carry no verdict).
+    for r in records:
+        if r.get("path") and not r.get("held", True):
+            log(
+                f"  {r['grasp']} left out: its demonstration did not hold "
+                f"({r.get('reason')}, taught {r.get('teachings', 1)} times)"
+            )
+    paths = [r["path"] for r in records if r.get("path") and r.get("held", True)]
     if not paths:
-        raise RuntimeError("no demonstration was recorded: nothing to learn from")
+        raise RuntimeError("no demonstration held its object: nothing to learn from")
     demos = [Demonstration.load(p) for p in paths]
     names = [Path(p).stem for p in paths]
     out: dict[str, str] = {}

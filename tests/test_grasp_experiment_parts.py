@@ -16,7 +16,15 @@ from rpgrip.planner.execution import (
     open_hand,
     pregrasp_pose,
 )
-from rpgrip.sim.grasp_experiment import format_table, run_jobs, summarise
+from rpgrip.sim import grasp_experiment
+from rpgrip.sim.grasp_experiment import (
+    ExperimentConfig,
+    format_table,
+    learn_models,
+    record_training,
+    run_jobs,
+    summarise,
+)
 from rpgrip.sim.teaching import TIP_CLEARANCE, TRAINING_GRASPS, TaughtGrasp, taught_grasps
 
 
@@ -83,6 +91,36 @@ def test_a_crashing_job_is_a_recorded_failure_not_a_missing_one():
                    on_done=lambda i, r: seen.append(i))  # fmt: skip
     assert sorted(seen) == [0, 1]
     assert all("crashed" in r and "exit" in r["crashed"] for r in out)
+
+
+def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_holds(
+    tmp_path, monkeypatch
+):
+    """Scripted teaching outcomes in place of the simulator: grasp 1 holds at once,
+    grasp 2 on its third teaching, grasp 3 never; each new teaching has a new seed."""
+    seeds: list[int] = []
+
+    def teach(kind, payload, timeout):
+        assert kind == "record"
+        seeds.append(payload["seed"])
+        n = payload["seed"] % 100
+        held = n == 1 or (n == 2 and payload["seed"] >= 200)
+        return {"grasp": f"grasp{n}", "path": payload["out"], "held": held,
+                "reason": "held" if held else "dropped"}  # fmt: skip
+
+    monkeypatch.setattr(grasp_experiment, "_run_job", teach)
+    config = ExperimentConfig(objects=[], grasps=(1, 2, 3), workers=1, work_dir=tmp_path,
+                              sensor_model="nominal")  # fmt: skip
+    records = record_training(config, log=lambda _m: None)
+    assert sorted(seeds) == [1, 2, 3, 102, 103, 202, 203]
+    assert [r["held"] for r in records] == [True, True, False]
+    assert [r["teachings"] for r in records] == [1, 3, 3]
+    assert records[1]["earlier_teachings"] == ["dropped", "dropped"]
+    assert "earlier_teachings" not in records[0]
+    logged: list[str] = []
+    with pytest.raises(RuntimeError, match="no demonstration held"):
+        learn_models(config, records[2:], log=logged.append)
+    assert "grasp3 left out" in logged[0] and "taught 3 times" in logged[0]
 
 
 def _result(model: str, grasp: int | None, success: bool, reason: str) -> dict:
