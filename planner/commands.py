@@ -72,6 +72,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     model = GraspModel.load(args.model)
     cloud = load_cloud(args.cloud)
     rep = OptimisationReport()
+    support = None
+    if args.support_height is not None:
+        # A horizontal support under the object: one point of its plane is enough.
+        xy = np.median(np.asarray(cloud)[:, :2], axis=0)
+        support = np.array([[xy[0], xy[1], args.support_height]])
     out = plan_grasps(
         model,
         cloud,
@@ -79,6 +84,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         rng=np.random.default_rng(args.seed),
         top_k=args.top,
         report=rep,
+        support=support,
     )
     result = {
         "kind": "rpgrip-grasp-candidates",
@@ -87,6 +93,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         "cloud": str(args.cloud),
         "camera": [float(v) for v in camera],
         "seed": args.seed,
+        "support_height": args.support_height,
         "report": _report_json(rep),
         "candidates": candidates_to_json(out),
     }
@@ -135,6 +142,11 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     plan.add_argument("--camera", type=float, nargs=3, default=None,
                       metavar=("X", "Y", "Z"),
                       help="camera position, world frame (default: the cell's camera)")  # fmt: skip
+    plan.add_argument(
+        "--support-height", type=float, default=None, metavar="Z",
+        help="height (m, world z) of the table the object stands on: fingers keep out of "
+        "it and the open hand's approach clears it (default: no support known)",
+    )  # fmt: skip
     plan.add_argument("--top", type=int, default=10, help="how many grasps to keep")
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--out", required=True, help="JSON of the ranked grasps to write")

@@ -460,6 +460,8 @@ def candidates_to_json(candidates: Sequence[GraspCandidate]) -> list[dict[str, A
             "log_collision": _finite(c.log_collision),
             "link_log_q": {n: _finite(v) for n, v in c.link_log_q.items()},
             "enclosure": _finite(c.enclosure),
+            "intrusion": _finite(c.intrusion),
+            "clearance": _finite(c.clearance),
             "motor": _motor_meta(c.motor),
         }
         for k, c in enumerate(candidates)

@@ -53,6 +53,27 @@ def test_learn_then_plan(model_file: Path, tmp_path: Path) -> None:
     assert cands[0]["motor"]["travel_m"]["1"] == 0.012
 
 
+def test_plan_on_a_support_keeps_the_open_hand_above_it(model_file: Path, tmp_path: Path) -> None:
+    """--support-height: every grasp written clears the table with its open hand;
+    a table above the object leaves no grasp, a typed error and no file."""
+    save_cloud(tmp_path / "cloud.ply", ellipsoid_cloud(seed=2))
+    cam = [str(v) for v in CAMERA]
+    out = tmp_path / "grasps.json"
+    base = ["plan", "--model", str(model_file), "--cloud", str(tmp_path / "cloud.ply"),
+            "--camera", *cam, "--top", "3", "--seed", "4", "--out", str(out)]  # fmt: skip
+    r = _run(*base, "--support-height", "-0.2")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["support_height"] == -0.2 and res["candidates"]
+    assert all(c["clearance"] >= 0.006 for c in res["candidates"]), res["candidates"]
+    out.unlink()
+    top = float(ellipsoid_cloud(seed=2)[:, 2].max())
+    r = _run(*base, "--support-height", f"{top + 0.1:.3f}")
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "NoFeasibleGraspError" in r.stderr and "support" in r.stderr, r.stderr
+    assert not out.exists()
+
+
 def _ply(path: Path, rows: list[str]) -> Path:
     head = ["ply", "format ascii 1.0", f"element vertex {len(rows)}",
             "property float x", "property float y", "property float z", "end_header"]  # fmt: skip
