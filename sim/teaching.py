@@ -40,6 +40,7 @@ from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
 from rpgrip.host.spec import DEFAULT_SPEC, GRASP_FRAME
 from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.enclosure import DEFAULT_CLEARANCE
 from rpgrip.planner.execution import (
     CAPTURE_Q,
     PREGRASP_OFFSET,
@@ -52,7 +53,9 @@ from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
 FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
-TIP_CLEARANCE = 0.006  # m, open fingertips above the table at the lowest (the planner keeps 5 mm)
+# m, open fingertips above the table at the lowest: the planner's clearance rule
+# with 1 mm to spare, so that every taught grasp meets the rule it teaches.
+TIP_CLEARANCE = DEFAULT_CLEARANCE + 0.001
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.spec import DEFAULT_SPEC
+from rpgrip.host.spec import DEFAULT_SPEC, N_JOINTS, N_RP
+from rpgrip.planner.enclosure import EnclosureCheck
 from rpgrip.planner.errors import EmptyCloudError
 from rpgrip.planner.execution import (
     WORKSPACE_BOX,
@@ -72,6 +73,19 @@ def test_taught_palm_pose_follows_the_object_and_clears_the_table():
     assert palm[2, 3] == pytest.approx(0.06 - 0.02 + finger)
     low = taught.palm_pose(obj, object_top=0.01)  # tips would go into the table
     assert low[2, 3] == pytest.approx(TIP_CLEARANCE + finger)
+
+
+def test_every_taught_grasp_meets_the_planners_clearance_rule():
+    """On an object too low for its tip depth, each taught grasp still keeps the
+    open hand above the table by the planner's margin: a grasp the operator taught
+    must not be one the planner may never return."""
+    cloud = np.random.default_rng(0).uniform([-0.02, -0.02, 0.0], [0.02, 0.02, 0.01], (200, 3))
+    check = EnclosureCheck(cloud, plane=(np.zeros(3), np.array([0.0, 0.0, 1.0])))
+    for taught in TRAINING_GRASPS:
+        palm = taught.palm_pose(np.eye(4), object_top=0.005)
+        h_c = np.zeros(N_JOINTS)
+        h_c[:N_RP] = np.radians(taught.rp_deg)
+        assert check.clearance(palm, h_c) >= check.min_clearance + 0.0009, taught.name
 
 
 def test_training_grasps_are_eight_on_six_objects_with_varied_rp():
