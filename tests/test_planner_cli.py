@@ -13,6 +13,7 @@ from planner_objects import CAMERA, ellipsoid_cloud, pose_error
 
 from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.enclosure import DEFAULT_CLEARANCE
 from rpgrip.planner.model import GraspModel
 from rpgrip.planner.pointcloud import save_cloud
 
@@ -65,7 +66,7 @@ def test_plan_on_a_support_keeps_the_open_hand_above_it(model_file: Path, tmp_pa
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     assert res["support_height"] == -0.2 and res["candidates"]
-    assert all(c["clearance"] >= 0.006 for c in res["candidates"]), res["candidates"]
+    assert all(c["clearance"] >= DEFAULT_CLEARANCE for c in res["candidates"]), res["candidates"]
     out.unlink()
     top = float(ellipsoid_cloud(seed=2)[:, 2].max())
     r = _run(*base, "--support-height", f"{top + 0.1:.3f}")
