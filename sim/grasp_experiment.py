@@ -417,9 +417,11 @@ def record_training(
         redone = run_jobs("record", retry, workers=config.workers, timeout=RECORD_TIMEOUT,
                           attempts=2, on_done=functools.partial(_done_of, again, done))  # fmt: skip
         for i, r in zip(again, redone, strict=True):
-            earlier[i].append(str(records[i].get("reason", "")))
-            if r.get("path"):
+            if r.get("path"):  # the new teaching is kept, the earlier one noted
+                earlier[i].append(str(records[i].get("reason", "")))
                 records[i] = r
+            else:  # it broke off: the earlier teaching stays, the crash is noted
+                earlier[i].append(f"crashed: {r.get('crashed', '')}")
     for i, r in enumerate(records):
         r["teachings"] = 1 + len(earlier[i])
         if earlier[i]:

@@ -111,12 +111,15 @@ def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_hold
     tmp_path, monkeypatch
 ):
     """Scripted teaching outcomes in place of the simulator: grasp 1 holds at once,
-    grasp 2 on its third teaching, grasp 3 never; each new teaching has a new seed."""
+    grasp 2 on its third teaching, grasp 3 never (its second teaching crashes);
+    each new teaching has a new seed."""
     seeds: list[int] = []
 
     def teach(kind, payload, timeout):
         assert kind == "record"
         seeds.append(payload["seed"])
+        if payload["seed"] == 103:
+            return {"crashed": "exit 1: boom"}
         n = payload["seed"] % 100
         held = n == 1 or (n == 2 and payload["seed"] >= 200)
         return {"grasp": f"grasp{n}", "path": payload["out"], "held": held,
@@ -126,10 +129,11 @@ def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_hold
     config = ExperimentConfig(objects=[], grasps=(1, 2, 3), workers=1, work_dir=tmp_path,
                               sensor_model="nominal")  # fmt: skip
     records = record_training(config, log=lambda _m: None)
-    assert sorted(seeds) == [1, 2, 3, 102, 103, 202, 203]
+    assert sorted(seeds) == [1, 2, 3, 102, 103, 103, 202, 203]  # a crash is run twice
     assert [r["held"] for r in records] == [True, True, False]
     assert [r["teachings"] for r in records] == [1, 3, 3]
     assert records[1]["earlier_teachings"] == ["dropped", "dropped"]
+    assert records[2]["earlier_teachings"] == ["crashed: exit 1: boom", "dropped"]
     assert "earlier_teachings" not in records[0]
     logged: list[str] = []
     with pytest.raises(RuntimeError, match="no demonstration held"):
