@@ -162,29 +162,34 @@ class ArmModel:
         tol_pos: float,
         tol_rot: float,
     ) -> tuple[FloatArray, float, float]:
-        """Damped least squares in the frame, clamped to the limits."""
+        """Damped least squares in the frame, clamped to the limits.
+
+        One kinematics pass per iteration: the joint Jacobians' pass places the
+        joints, and only this frame is placed from them (the values are those of
+        a full frames pass)."""
         q = q0.copy()
         model, data = self.model, self.data
-        damping = 1e-6
+        arm_idx, arm_v, lower, upper = self._arm_idx, self._arm_v, self.lower, self.upper
+        damped = 1e-6 * np.eye(6)
         best = (q.copy(), np.inf, np.inf)
         for _ in range(iters):
-            full[self._arm_idx] = q
-            pin.framesForwardKinematics(model, data, full)
-            err = pin.log6(data.oMf[fid].actInv(target)).vector
+            full[arm_idx] = q
+            pin.computeJointJacobians(model, data, full)
+            pose = pin.updateFramePlacement(model, data, fid)
+            err = pin.log6(pose.actInv(target)).vector
             ep, er = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
             if ep + er < best[1] + best[2]:
                 best = (q.copy(), ep, er)
             if ep < tol_pos and er < tol_rot:
                 return q, ep, er
-            pin.computeJointJacobians(model, data, full)
-            jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL)[:, self._arm_v]
-            jlog = pin.Jlog6(data.oMf[fid].actInv(target))
+            jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL)[:, arm_v]
+            jlog = pin.Jlog6(pose.actInv(target))
             jj = -jlog @ jac
-            dq = -jj.T @ np.linalg.solve(jj @ jj.T + damping * np.eye(6), err)
+            dq = -jj.T @ np.linalg.solve(jj @ jj.T + damped, err)
             step = np.abs(dq).max()
             if step > 0.5:
                 dq *= 0.5 / step
-            q = np.clip(q + dq, self.lower, self.upper)
+            q = np.clip(q + dq, lower, upper)
         return best
 
     def ik(

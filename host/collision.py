@@ -18,6 +18,7 @@ planner and the simulator see the same cell. Pairs never checked (`disabled_pair
 from __future__ import annotations
 
 import os
+import weakref
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -39,6 +40,49 @@ def _obstacle_geometry(ob: Obstacle) -> coal.CollisionGeometry:
     if ob.shape == "sphere":
         return coal.Sphere(float(ob.size[0]))
     raise ValueError(f"obstacle {ob.name}: shape {ob.shape!r} is not known")
+
+
+# Per arm model: (candidate pairs, h_c, samples, threshold, seed) -> the pairs found
+# in collision in nearly all random configurations. A trial builds a checker for
+# every obstacle set (with and without the target, the reconfiguration's sets)
+# at one h_c; the probe is the same for all of them.
+_ALWAYS: weakref.WeakKeyDictionary[ArmModel, dict[Any, frozenset[tuple[str, str]]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _always_colliding(
+    arm: ArmModel,
+    gm: pin.GeometryModel,
+    candidates: Sequence[tuple[int, int]],
+    h_c: NDArray[np.float64] | None,
+    samples: int,
+    threshold: float,
+    seed: int,
+) -> frozenset[tuple[str, str]]:
+    """The candidate self pairs in collision in at least `threshold` of `samples`
+    random arm configurations (seeded), computed once per arm model and inputs."""
+    names = tuple((gm.geometryObjects[i].name, gm.geometryObjects[j].name) for i, j in candidates)
+    key = (names, None if h_c is None else h_c.tobytes(), samples, threshold, seed)
+    memo = _ALWAYS.setdefault(arm, {})
+    if key not in memo:
+        model = arm.model
+        probe = pin.GeometryModel(gm)
+        probe.removeAllCollisionPairs()
+        for i, j in candidates:
+            probe.addCollisionPair(pin.CollisionPair(i, j))
+        pdata = pin.GeometryData(probe)
+        rng = np.random.default_rng(seed)
+        hits = np.zeros(len(probe.collisionPairs))
+        for _ in range(samples):
+            full = arm.configuration(arm.random_q(rng), h_c)
+            pin.updateGeometryPlacements(model, arm.data, probe, pdata, full)
+            for k in range(len(probe.collisionPairs)):
+                hits[k] += pin.computeCollision(probe, pdata, k)
+        memo[key] = frozenset(
+            _key(*pair) for pair, n in zip(names, hits, strict=True) if n >= threshold * samples
+        )
+    return memo[key]
 
 
 class CollisionChecker:
@@ -64,7 +108,8 @@ class CollisionChecker:
         for g in arm.geometry.geometryObjects:
             geom = g.geometry
             if isinstance(geom, coal.BVHModelBase):
-                geom.buildConvexHull(True, "Qt")
+                if geom.convex is None:  # once per arm model: the same hull every time
+                    geom.buildConvexHull(True, "Qt")
                 geom = geom.convex
             gm.addGeometryObject(pin.GeometryObject(g.name, g.parentJoint, g.parentFrame,
                                                     g.placement, geom))  # fmt: skip
@@ -106,23 +151,14 @@ class CollisionChecker:
                     gm.addCollisionPair(pin.CollisionPair(i, k))
         # Self pairs that collide almost always (meshes that overlap at the joints).
         if candidates and always_samples > 0:
-            probe = pin.GeometryModel(gm)
+            always = _always_colliding(arm, gm, candidates, self.h_c, always_samples,
+                                       always_threshold, seed)  # fmt: skip
             for i, j in candidates:
-                probe.addCollisionPair(pin.CollisionPair(i, j))
-            pdata = pin.GeometryData(probe)
-            rng = np.random.default_rng(seed)
-            hits = np.zeros(len(probe.collisionPairs))
-            for _ in range(always_samples):
-                full = arm.configuration(arm.random_q(rng), self.h_c)
-                pin.updateGeometryPlacements(model, arm.data, probe, pdata, full)
-                for k in range(len(probe.collisionPairs)):
-                    hits[k] += pin.computeCollision(probe, pdata, k)
-            for k, cp in enumerate(probe.collisionPairs):
-                a, b = probe.geometryObjects[cp.first].name, probe.geometryObjects[cp.second].name
-                if hits[k] >= always_threshold * always_samples:
-                    disabled.add(_key(a, b))
-                elif cp.second < n_robot:
-                    gm.addCollisionPair(pin.CollisionPair(cp.first, cp.second))
+                key = _key(gm.geometryObjects[i].name, gm.geometryObjects[j].name)
+                if key in always:
+                    disabled.add(key)
+                else:
+                    gm.addCollisionPair(pin.CollisionPair(i, j))
         self.disabled_pairs: tuple[tuple[str, str], ...] = tuple(sorted(disabled))
         self.data = pin.GeometryData(gm)
         for req in self.data.collisionRequests:

@@ -541,6 +541,12 @@ def format_errors(table: dict[str, dict[str, dict[str, float]]]) -> list[str]:
 # --- command line ---------------------------------------------------------------------
 
 
+def calibration_job(payload: dict[str, Any]) -> dict[str, Any]:
+    """`rpgrip.sim.jobs`' entry point: a calibration session saved at `out`."""
+    calibrate_sim(payload["out"], seed=int(payload["seed"]))
+    return {"path": payload["out"]}
+
+
 def calibrate_sim(out: str | Path, data: str | Path | None = None, seed: int = 0,
                   log: Callable[[str], None] = print) -> TrackerFit:  # fmt: skip
     """`rpgrip calibrate-sim`: record a session (kept in `data` if given), fit eq. 2,

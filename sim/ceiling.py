@@ -172,8 +172,13 @@ def _place_and_hold(spec: CeilingSpec, taught: TaughtGrasp, outcome: TypeOutcome
         outcome.reason, outcome.message = DEVICE_ERROR, f"{type(exc).__name__}: {exc}"
 
 
+def ceiling_job(payload: dict[str, Any]) -> dict[str, Any]:
+    """`rpgrip.sim.jobs`' entry point: every grasp type on one object-pose."""
+    return run_ceiling(CeilingSpec(**dict(payload, grasps=tuple(payload["grasps"]))))
+
+
 def run_ceiling(spec: CeilingSpec) -> dict[str, Any]:
-    """Every grasp type on one object-pose (the worker's entry point)."""
+    """Every grasp type on one object-pose, in this process."""
     import time
 
     res = CeilingResult(spec.object_label, spec.pose, spec.seed)

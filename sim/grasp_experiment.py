@@ -13,9 +13,9 @@
     report  -> success per training grasp and overall for both model sets,
                failure reasons, timings per stage, JSON, a plot, snapshots
 
-Every trial and every recording runs in its own process (`python -m
-rpgrip.sim.grasp_experiment job IN OUT`), `workers` at a time: a crash or a
-hang becomes a failed trial with its reason, never a missing one. The host
+Every trial and every recording runs in its own process (`rpgrip.sim.jobs`),
+`workers` at a time: a crash or a hang becomes a failed trial with its reason,
+never a missing one. The host
 side of a trial only uses the SDK (`Arm`, `Gripper`) and the planner; the
 simulator is touched for ground truth and for what an operator does by hand
 while teaching.
@@ -28,14 +28,9 @@ import functools
 import hashlib
 import json
 import os
-import subprocess
-import sys
-import tempfile
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from rpgrip.host.files import write_json_atomic
+from rpgrip.sim.jobs import run_jobs
 from rpgrip.sim.objects import ObjectSpec, parse_object_line
 from rpgrip.sim.stats import format_rate, wilson_interval
 
@@ -333,57 +329,6 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
 
 
 # --- running jobs in worker processes --------------------------------------------------
-
-
-def _run_job(kind: str, payload: dict[str, Any], timeout: float) -> dict[str, Any]:
-    """Run one job in a fresh Python process; its JSON result, or an error record."""
-    with tempfile.TemporaryDirectory(prefix="rpgrip-job-") as tmp:
-        inp, out = Path(tmp) / "in.json", Path(tmp) / "out.json"
-        inp.write_text(json.dumps(payload))
-        cmd = [sys.executable, "-m", "rpgrip.sim.grasp_experiment", "job", kind, str(inp), str(out)]
-        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-        except subprocess.TimeoutExpired:
-            return {"crashed": f"timed out after {timeout:.0f} s"}
-        if proc.returncode != 0 or not out.is_file():
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-            return {"crashed": f"exit {proc.returncode}: " + " | ".join(tail)}
-        result: dict[str, Any] = json.loads(out.read_text())
-        return result
-
-
-def run_jobs(
-    kind: str,
-    payloads: Sequence[dict[str, Any]],
-    *,
-    workers: int,
-    timeout: float,
-    attempts: int = 1,
-    on_done: Callable[[int, dict[str, Any]], None] = lambda _i, _r: None,
-) -> list[dict[str, Any]]:
-    """All jobs, `workers` processes at a time, results in input order. A job that
-    crashes is run again up to `attempts` times in all; the crashes are kept in
-    its result (`earlier_crashes`), so none goes unreported."""
-    results: list[dict[str, Any]] = [{} for _ in payloads]
-    lock = threading.Lock()
-
-    def one(i: int) -> None:
-        crashes: list[str] = []
-        for _ in range(max(1, attempts)):
-            r = _run_job(kind, dict(payloads[i]), timeout)
-            if "crashed" not in r:
-                break
-            crashes.append(str(r["crashed"]))
-        if crashes and "crashed" not in r:
-            r["earlier_crashes"] = crashes
-        with lock:
-            results[i] = r
-            on_done(i, r)
-
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        list(pool.map(one, range(len(payloads))))
-    return results
 
 
 class Progress:
@@ -948,32 +893,12 @@ def plot_summary(summary: dict[str, Any], grasp_names: Sequence[str], path: Path
     os.replace(tmp, path)
 
 
-# --- worker entry point ----------------------------------------------------------------
+# --- the jobs (rpgrip.sim.jobs runs each in a process of its own) ------------------------
 
 
-def _job_main(argv: Sequence[str]) -> int:
-    kind, inp, out = argv
-    payload = json.loads(Path(inp).read_text())
-    if kind == "trial":
-        result = run_trial(TrialSpec(**payload)).to_dict()
-    elif kind == "record":
-        result = run_record(RecordSpec(**payload))
-    elif kind == "ceiling":
-        from rpgrip.sim.ceiling import CeilingSpec, run_ceiling
-
-        result = run_ceiling(CeilingSpec(**dict(payload, grasps=tuple(payload["grasps"]))))
-    elif kind == "calibrate":
-        from rpgrip.sim.calibration_session import calibrate_sim
-
-        calibrate_sim(payload["out"], seed=int(payload["seed"]))
-        result = {"path": payload["out"]}
-    else:
-        raise SystemExit(f"unknown job kind {kind!r}")
-    write_json_atomic(out, result)
-    return 0
+def trial_job(payload: dict[str, Any]) -> dict[str, Any]:
+    return run_trial(TrialSpec(**payload)).to_dict()
 
 
-if __name__ == "__main__":
-    if len(sys.argv) >= 2 and sys.argv[1] == "job":
-        sys.exit(_job_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m rpgrip.sim.grasp_experiment job KIND IN.json OUT.json")
+def record_job(payload: dict[str, Any]) -> dict[str, Any]:
+    return run_record(RecordSpec(**payload))

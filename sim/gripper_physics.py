@@ -162,6 +162,60 @@ def flexion_spring_torque(joint: int, q: float, spec: GripperSpec = DEFAULT_SPEC
     return pre * _smoothstep(q / PSI_SMOOTH) + k * max(q, 0.0)
 
 
+@dataclass(frozen=True)
+class _StepConstants:
+    """The spec's numbers the per-step tendon model uses, bound once."""
+
+    r: tuple[float, float, float, float]  # joint pulley radii (joint 2's at full cam)
+    R: float  # drive pulley radius
+    ks: float
+    cs: float
+    damping: float
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    cam_start: float
+    cam_width: float
+    arm_min: float
+    g0: float  # joint2_tendon_length's g(0)
+    pre1: float
+    pre2: float
+    pre3: float
+    pre4: float
+    k1: float
+    k2: float
+    k3: float
+    k4: float
+    backstop_k: float
+    backstop_c: float
+    backstop_torque: float
+    joint_friction: float
+
+    @classmethod
+    def of(cls, spec: GripperSpec) -> _StepConstants:
+        fb = spec.four_bar
+        width = fb.cam_full - fb.cam_start
+        pre, stiff = spec.spring_preload, spec.spring_stiffness
+        return cls(
+            r=tuple(spec.joint_pulley_radii),  # type: ignore[arg-type]
+            R=spec.drive_pulley_radius,
+            ks=spec.tendon.stiffness,
+            cs=spec.tendon.damping,
+            damping=spec.body.joint_damping,
+            lower=tuple(spec.flexion_lower),
+            upper=tuple(spec.flexion_upper),
+            cam_start=fb.cam_start,
+            cam_width=width,
+            arm_min=fb.moment_arm_min,
+            g0=width * _smoothstep_integral((0.0 - fb.cam_start) / width),
+            pre1=pre[0], pre2=pre[1], pre3=pre[2], pre4=pre[3],
+            k1=stiff[0], k2=stiff[1], k3=stiff[2], k4=stiff[3],
+            backstop_k=fb.backstop_stiffness,
+            backstop_c=fb.backstop_damping,
+            backstop_torque=fb.backstop_torque,
+            joint_friction=spec.body.joint_friction,
+        )  # fmt: skip
+
+
 # --- snapshots ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class GripperSnapshot:
@@ -194,6 +248,7 @@ class GripperPhysics:
         self.spec = spec
         self.drive = drive or DriveConfig.default(spec)
         self.max_dt = max_dt
+        self._k = _StepConstants.of(spec)
         self._t = 0.0
         self._cmd_lock = threading.Lock()
         by_name = {}
@@ -345,7 +400,12 @@ class GripperPhysics:
         return self.snapshot
 
     def _take_state_and_apply(self, advance: float | None) -> GripperSnapshot:
-        spec = self.spec
+        # The hot path, once per physics step: the model of the functions above
+        # (joint2_moment_arm, tendon_length, four_bar_torque, flexion_spring_torque)
+        # with the spec's numbers bound once (`_StepConstants`); the same arithmetic
+        # in the same order, so the results are the functions' to the bit
+        # (tests/test_gripper_physics.py checks it).
+        k = self._k
         states = p.getJointStates(self.body, self.joint_ids, physicsClientId=self.client)
         q = [s[0] for s in states]
         qd = [s[1] for s in states]
@@ -353,19 +413,20 @@ class GripperPhysics:
             self._t += advance
         with self._cmd_lock:
             commands = list(self._commands)
-        r = spec.joint_pulley_radii
-        R = spec.drive_pulley_radius
-        ks, cs = spec.tendon.stiffness, spec.tendon.damping
-        damping = spec.body.joint_damping
+        r0, r1_max, r2, r3 = k.r
+        R, ks, cs, damping = k.R, k.ks, k.cs, k.damping
+        lo1, lo2, lo3, lo4 = k.lower
+        hi1, hi2, hi3, hi4 = k.upper
         motors: list[PlantState] = []
         winding: list[float] = []
         torques: list[float] = []
         j2_targets: list[float] = []
         j2_forces: list[float] = []
+        tension_now = self._tension
         for m in range(N_FINGERS):
             plant = self._plants[m]
             sign = self._direction[m]
-            plant.load_torque = sign * self._tension[m] * R
+            plant.load_torque = sign * tension_now[m] * R
             if advance is None:
                 state = PlantState(plant.position, plant.velocity, plant.current)
             else:
@@ -374,16 +435,40 @@ class GripperPhysics:
             w = sign * (state.position - self._open_rad[m])
             wd = sign * state.velocity
             winding.append(w)
-            i0 = flexion_index(m, 1)
+            i0 = N_RP + 4 * m
             q1, q2, q3, q4 = q[i0 : i0 + 4]
             d1, d2, d3, d4 = qd[i0 : i0 + 4]
-            r2 = joint2_moment_arm(q2, spec)
-            stretch = R * w - tendon_length(_on_range(q[i0 : i0 + 4], spec), spec)
-            rate = R * wd - (r[0] * d1 + r2 * d2 + r[2] * d3 + r[3] * d4)
+            # joint2_moment_arm(q2)
+            x = (q2 - k.cam_start) / k.cam_width
+            x = min(1.0, max(0.0, x))
+            r2q = k.arm_min + (r1_max - k.arm_min) * (x * x * (3.0 - 2.0 * x))
+            # tendon_length(_on_range(q)), joint 2's part by joint2_tendon_length
+            c1 = min(max(q1, lo1), hi1)
+            c2 = min(max(q2, lo2), hi2)
+            c3 = min(max(q3, lo3), hi3)
+            c4 = min(max(q4, lo4), hi4)
+            u = (c2 - k.cam_start) / k.cam_width
+            if u <= 0.0:
+                integral = 0.0
+            elif u >= 1.0:
+                integral = 0.5 + (u - 1.0)
+            else:
+                integral = u * u * u - 0.5 * u * u * u * u
+            l2 = k.arm_min * c2 + (r1_max - k.arm_min) * (k.cam_width * integral - k.g0)
+            stretch = R * w - (r0 * c1 + l2 + r2 * c3 + r3 * c4)
+            rate = R * wd - (r0 * d1 + r2q * d2 + r2 * d3 + r3 * d4)
             tension = max(0.0, ks * stretch + cs * rate) if stretch > 0.0 else 0.0
-            self._tension[m] = tension
+            tension_now[m] = tension
             psi, psi_dot = q1 + q2, d1 + d2
-            d = four_bar_torque(psi, psi_dot, spec)
+            # four_bar_torque(psi, psi_dot)
+            if psi >= 0.0:
+                d = k.pre2 * math.tanh(psi / PSI_SMOOTH) + k.k2 * psi
+            else:
+                d = (
+                    k.pre2 * math.tanh(psi / PSI_SMOOTH)
+                    + k.backstop_k * psi
+                    + (k.backstop_c * psi_dot)
+                )
             # The parallel constraint (psi >= 0), implicit: a velocity motor on joint
             # 2 that cancels the backward motion and takes back a violation, with at
             # most backstop_torque. Engaged when psi would cross 0 this step; released
@@ -396,26 +481,33 @@ class GripperPhysics:
             self._backstop[m] = engaged
             if engaged:
                 j2_targets.append(-d1 + BACKSTOP_RECOVERY * max(0.0, -psi))
-                j2_forces.append(spec.four_bar.backstop_torque)
+                j2_forces.append(k.backstop_torque)
             else:
                 j2_targets.append(0.0)
-                j2_forces.append(spec.body.joint_friction)
+                j2_forces.append(k.joint_friction)
+            # flexion_spring_torque(j, q) of joints 1, 3 and 4
+            s1 = min(1.0, max(0.0, q1 / PSI_SMOOTH))
+            s3 = min(1.0, max(0.0, q3 / PSI_SMOOTH))
+            s4 = min(1.0, max(0.0, q4 / PSI_SMOOTH))
+            spring1 = k.pre1 * (s1 * s1 * (3.0 - 2.0 * s1)) + k.k1 * max(q1, 0.0)
+            spring3 = k.pre3 * (s3 * s3 * (3.0 - 2.0 * s3)) + k.k3 * max(q3, 0.0)
+            spring4 = k.pre4 * (s4 * s4 * (3.0 - 2.0 * s4)) + k.k4 * max(q4, 0.0)
             torques += [
-                tension * r[0] - flexion_spring_torque(1, q1, spec) - d - damping * d1,
-                tension * r2 - d - damping * d2,
-                tension * r[2] - flexion_spring_torque(3, q3, spec) - damping * d3,
-                tension * r[3] - flexion_spring_torque(4, q4, spec) - damping * d4,
+                tension * r0 - spring1 - d - damping * d1,
+                tension * r2q - d - damping * d2,
+                tension * r2 - spring3 - damping * d3,
+                tension * r3 - spring4 - damping * d4,
             ]
         # A joint on its stop: the stop takes the torque (internal to the finger);
         # handing all of it to pybullet's limit constraint on these light links
         # makes the constraint overshoot, so only a holding torque is applied.
-        lower, upper = spec.flexion_lower, spec.flexion_upper
+        lower, upper = k.lower, k.upper
         for n, tau in enumerate(torques):
-            k = n % 4
+            j = n % 4
             qn = q[N_RP + n]
-            if tau > STOP_HOLD and qn >= upper[k] - STOP_BAND:
+            if tau > STOP_HOLD and qn >= upper[j] - STOP_BAND:
                 torques[n] = STOP_HOLD
-            elif tau < -STOP_HOLD and qn <= lower[k] + STOP_BAND:
+            elif tau < -STOP_HOLD and qn <= lower[j] + STOP_BAND:
                 torques[n] = -STOP_HOLD
         p.setJointMotorControlArray(
             self.body,
@@ -434,7 +526,7 @@ class GripperPhysics:
         )
         # The cam and latch follow the tension through their own inertia and springs:
         # a first-order lag, so a tension spike of a millisecond does not latch.
-        lag = 1.0 if not advance else min(1.0, advance / spec.rp.latch_time_constant)
+        lag = 1.0 if not advance else min(1.0, advance / self.spec.rp.latch_time_constant)
         for finger, lock in self._locks.items():
             felt = self._latch_tension[finger]
             self._latch_tension[finger] = felt + (self._tension[finger] - felt) * lag

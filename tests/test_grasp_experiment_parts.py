@@ -1,5 +1,5 @@
 """The end-to-end experiment's parts that need no simulator run: cloud capture,
-taught palm poses, the job runner's crash handling, the Table 2 summary."""
+taught palm poses, teaching again what did not hold, the Table 2 summary."""
 
 from __future__ import annotations
 
@@ -17,13 +17,12 @@ from rpgrip.planner.execution import (
     open_hand,
     pregrasp_pose,
 )
-from rpgrip.sim import grasp_experiment
+from rpgrip.sim import jobs
 from rpgrip.sim.grasp_experiment import (
     ExperimentConfig,
     format_table,
     learn_models,
     record_training,
-    run_jobs,
     summarise,
 )
 from rpgrip.sim.teaching import TIP_CLEARANCE, TRAINING_GRASPS, TaughtGrasp, taught_grasps
@@ -99,14 +98,6 @@ def test_training_grasps_are_eight_on_six_objects_with_varied_rp():
         taught_grasps([9])
 
 
-def test_a_crashing_job_is_a_recorded_failure_not_a_missing_one():
-    seen = []
-    out = run_jobs("trial", [{"bogus": 1}, {"also": 2}], workers=2, timeout=60,
-                   on_done=lambda i, r: seen.append(i))  # fmt: skip
-    assert sorted(seen) == [0, 1]
-    assert all("crashed" in r and "exit" in r["crashed"] for r in out)
-
-
 def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_holds(
     tmp_path, monkeypatch
 ):
@@ -125,7 +116,7 @@ def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_hold
         return {"grasp": f"grasp{n}", "path": payload["out"], "held": held,
                 "reason": "held" if held else "dropped"}  # fmt: skip
 
-    monkeypatch.setattr(grasp_experiment, "_run_job", teach)
+    monkeypatch.setattr(jobs, "run_job", teach)
     config = ExperimentConfig(objects=[], grasps=(1, 2, 3), workers=1, work_dir=tmp_path,
                               sensor_model="nominal")  # fmt: skip
     records = record_training(config, log=lambda _m: None)

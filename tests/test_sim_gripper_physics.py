@@ -413,3 +413,63 @@ def test_model_inertias_are_used_whatever_the_load_flags(urdf):
             assert info[2] == pytest.approx(inertial.diag, rel=1e-9), name
     finally:
         scene.close()
+
+
+def test_the_per_step_model_is_the_documented_functions_to_the_bit(urdf, monkeypatch):
+    """The hot path binds the spec once and inlines the model; for joints all over
+    their ranges (past the stops too, both ways of psi) its tensions and joint
+    torques equal those of joint2_moment_arm, tendon_length, four_bar_torque and
+    flexion_spring_torque exactly."""
+    from rpgrip.sim import gripper_physics as gp
+
+    scene = Scene(urdf)
+    ph = scene.physics
+    applied: dict[str, list[float]] = {}
+    real = p.setJointMotorControlArray
+
+    def spy(body, joints, mode, **kw):
+        if mode == p.TORQUE_CONTROL:
+            applied["torques"] = list(kw["forces"])
+        return real(body, joints, mode, **kw)
+
+    monkeypatch.setattr(gp.p, "setJointMotorControlArray", spy)
+    rng = np.random.default_rng(7)
+    lo, hi = np.asarray(SPEC.flexion_lower), np.asarray(SPEC.flexion_upper)
+    for finger in range(3):
+        ph.command_winding(finger, 3.0, 0.8)
+    for _ in range(40):
+        for m in range(3):
+            for k in range(1, 5):
+                span = hi[k - 1] - lo[k - 1]
+                q = rng.uniform(lo[k - 1] - 0.1 * span, hi[k - 1] + 0.1 * span)
+                p.resetJointState(scene.body, ph.joint_ids[flexion_index(m, k)], q,
+                                  rng.normal(0, 2.0), physicsClientId=scene.client)  # fmt: skip
+        ph.step(DT)
+        snap = ph.snapshot
+        for m in range(3):
+            i0 = flexion_index(m, 1)
+            q, qd = snap.h_c[i0 : i0 + 4], snap.h_c_dot[i0 : i0 + 4]
+            w, wd = snap.winding[m], ph._direction[m] * snap.motors[m].velocity
+            r, R = SPEC.joint_pulley_radii, SPEC.drive_pulley_radius
+            r2 = joint2_moment_arm(q[1], SPEC)
+            stretch = R * w - gp.tendon_length(gp._on_range(q, SPEC), SPEC)
+            rate = R * wd - (r[0] * qd[0] + r2 * qd[1] + r[2] * qd[2] + r[3] * qd[3])
+            ks, cs = SPEC.tendon.stiffness, SPEC.tendon.damping
+            tension = max(0.0, ks * stretch + cs * rate) if stretch > 0.0 else 0.0
+            assert snap.tension[m] == tension
+            d = four_bar_torque(q[0] + q[1], qd[0] + qd[1], SPEC)
+            c = SPEC.body.joint_damping
+            expected = [
+                tension * r[0] - gp.flexion_spring_torque(1, q[0], SPEC) - d - c * qd[0],
+                tension * r2 - d - c * qd[1],
+                tension * r[2] - gp.flexion_spring_torque(3, q[2], SPEC) - c * qd[2],
+                tension * r[3] - gp.flexion_spring_torque(4, q[3], SPEC) - c * qd[3],
+            ]
+            got_m = applied["torques"][4 * m : 4 * m + 4]
+            for k, (got, want) in enumerate(zip(got_m, expected, strict=True)):
+                if want > gp.STOP_HOLD and q[k] >= hi[k] - gp.STOP_BAND:
+                    want = gp.STOP_HOLD  # on the stop, only a holding torque
+                elif want < -gp.STOP_HOLD and q[k] <= lo[k] + gp.STOP_BAND:
+                    want = -gp.STOP_HOLD
+                assert got == want
+    p.disconnect(scene.client)

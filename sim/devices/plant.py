@@ -119,9 +119,7 @@ class FirstOrderPlant:
         elapsed = t - self._t
         self._t = t
         steps = max(1, min(2000, math.ceil(elapsed / self.max_substep)))
-        dt = elapsed / steps
-        for _ in range(steps):
-            self._substep(command, dt)
+        self._advance(command, steps, elapsed / steps)
         return PlantState(self.position, self.velocity, self.current)
 
     # --- internals ----------------------------------------------------------
@@ -145,31 +143,45 @@ class FirstOrderPlant:
             return _clamp(command.goal_pwm * self.motor.stall_current, limit)
         return _clamp(self.kp * (command.goal_position - x), self._i_max(command))
 
-    def _substep(self, command: PlantCommand, dt: float) -> None:
-        x = self.position
-        i = self._current(command, x, self.velocity)
-        kt = self.motor.torque_constant
-        v = (kt * i - self.load_torque) / self.damping
-        vmax = self.motor.no_load_speed
-        v = max(-vmax, min(vmax, v))
-        position_mode = command.torque_enabled and command.mode in (
-            OperatingMode.POSITION,
-            OperatingMode.EXTENDED_POSITION,
-            OperatingMode.CURRENT_BASED_POSITION,
-        )
-        if position_mode and abs(i) < self._i_max(command):
-            # Linear region: relax toward the equilibrium without overshooting it.
-            x_eq = command.goal_position - self.load_torque / (kt * self.kp)
-            dx = (x_eq - x) * min(1.0, dt / self.time_constant)
-            x_new = x + max(-vmax * dt, min(vmax * dt, dx))
-        else:
-            x_new = x + v * dt
+    def _advance(self, command: PlantCommand, steps: int, dt: float) -> None:
+        """`steps` substeps of `dt` with `command` held: `_current`'s law, bound
+        once per call (the servo emulator steps every physics step)."""
+        kt, vmax = self.motor.torque_constant, self.motor.no_load_speed
+        kp, load = self.kp, self.load_torque
+        mode = command.mode
+        i_max = self._i_max(command)
+        position_law = command.torque_enabled and mode in _POSITION_MODES
+        # A current that does not depend on the position (torque off, current,
+        # velocity and PWM modes) is the same all through the call.
+        fixed = None if position_law else self._current(command, self.position, self.velocity)
+        goal = command.goal_position
+        x_eq = goal - load / (kt * kp)
+        relax = min(1.0, dt / self.time_constant)
         stop = self.stop_position
-        if stop is not None and x_new > stop and x_new > x:
-            x_new = max(x, stop)
-        self.velocity = (x_new - x) / dt if dt > 0 else 0.0
-        self.position = x_new
-        self.current = self._current(command, x_new, self.velocity)
+        x, velocity = self.position, self.velocity
+        for _ in range(steps):
+            i = max(-i_max, min(i_max, kp * (goal - x))) if fixed is None else fixed
+            if position_law and abs(i) < i_max:
+                # Linear region: relax toward the equilibrium without overshooting it.
+                dx = (x_eq - x) * relax
+                x_new = x + max(-vmax * dt, min(vmax * dt, dx))
+            else:
+                v = (kt * i - load) / self.damping
+                v = max(-vmax, min(vmax, v))
+                x_new = x + v * dt
+            if stop is not None and x_new > stop and x_new > x:
+                x_new = max(x, stop)
+            velocity = (x_new - x) / dt if dt > 0 else 0.0
+            x = x_new
+        self.position, self.velocity = x, velocity
+        self.current = max(-i_max, min(i_max, kp * (goal - x))) if fixed is None else fixed
+
+
+_POSITION_MODES = (
+    OperatingMode.POSITION,
+    OperatingMode.EXTENDED_POSITION,
+    OperatingMode.CURRENT_BASED_POSITION,
+)
 
 
 def _clamp(value: float, limit: float) -> float:
