@@ -17,7 +17,6 @@ planner and the simulator see the same cell. Pairs never checked (`disabled_pair
 
 from __future__ import annotations
 
-import os
 import weakref
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -28,6 +27,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.arm_model import ARM_JOINT_NAMES, ArmModel
+from rpgrip.host.threads import worker_threads
 from rpgrip.sim.scenes import Obstacle
 
 
@@ -204,7 +204,7 @@ class CollisionChecker:
         qa = np.atleast_2d(np.asarray(qs, dtype=float))
         if len(qa) == 0:
             return np.zeros(0, dtype=bool)
-        threads = max(1, min(threads, os.cpu_count() or 1))
+        threads = max(1, min(threads, worker_threads()))
         if self._pool is None or self._pool.size() < threads:
             pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(
                 self.arm.model, self.geometry, threads

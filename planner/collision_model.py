@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from rpgrip.host.threads import worker_threads
 from rpgrip.planner.errors import EmptyCloudError, PlannerError
 from rpgrip.planner.features import SurfaceFeatures
 from rpgrip.planner.hand import HandModel
@@ -122,7 +123,9 @@ class SoftCollisionModel:
         """Penetration depths (...,) of points x (..., 3)."""
         xa = np.asarray(x, dtype=np.float64)
         flat = xa.reshape(-1, 3)
-        dist, idx = self._tree.query(flat, k=1, distance_upper_bound=self.max_distance, workers=-1)
+        dist, idx = self._tree.query(
+            flat, k=1, distance_upper_bound=self.max_distance, workers=worker_threads()
+        )
         hit = np.isfinite(dist)
         out = np.zeros(flat.shape[0])
         i = idx[hit]

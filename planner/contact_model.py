@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.threads import worker_threads
 from rpgrip.planner.density import (
     DEFAULT_KAPPA,
     DEFAULT_SIGMA_P,
@@ -120,7 +121,7 @@ def _field_pairs(
     centre_w = np.einsum("bij,bj->bi", flat[:, :3, :3], hand.centres[li]) + flat[:, :3, 3]
     radius = np.linalg.norm(hand.half_extents[li], axis=1) + delta
     tree = tree if tree is not None else cKDTree(features.p)
-    lists = tree.query_ball_point(centre_w, radius, workers=-1)
+    lists = tree.query_ball_point(centre_w, radius, workers=worker_threads())
     counts = np.fromiter(map(len, lists), dtype=np.intp, count=len(lists))
     j = np.fromiter(chain.from_iterable(lists), dtype=np.intp, count=int(counts.sum()))
     b = np.repeat(np.arange(flat.shape[0]), counts)

@@ -17,7 +17,6 @@ with a segmented logsumexp.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -27,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.special import ive
 
+from rpgrip.host.threads import worker_threads
 from rpgrip.planner.errors import DensityError
 from rpgrip.planner.features import SurfaceFeatures
 
@@ -283,7 +283,7 @@ class ObjectDensity:
             return out
         if not cutoff > 0:
             raise DensityError(f"cutoff must be positive or None, got {cutoff}")
-        lists = self._tree.query_ball_point(pq, cutoff * self.sigma_p, workers=_workers())
+        lists = self._tree.query_ball_point(pq, cutoff * self.sigma_p, workers=worker_threads())
         counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
         if counts.sum() == 0:
             return out
@@ -451,7 +451,7 @@ class PoseDensityStack:
             if 2.0 * self.kappa[i] - cutoff**2 > 40.0:
                 for k in (min(self.nearest, n2), min(_SECOND_PASS * self.nearest, n2)):
                     d, idx = tree.query(
-                        x[redo], k=k, distance_upper_bound=cutoff, workers=_workers()
+                        x[redo], k=k, distance_upper_bound=cutoff, workers=worker_threads()
                     )
                     d = np.asarray(d).reshape(redo.size, k)
                     idx = np.minimum(np.asarray(idx).reshape(redo.size, k), n2)
@@ -469,7 +469,7 @@ class PoseDensityStack:
         """Every kernel of density i within the cutoff, each pair evaluated in full."""
         m = x.shape[0]
         out = np.full(m, -np.inf)
-        lists = self._trees[i].query_ball_point(x, cutoff, workers=_workers())
+        lists = self._trees[i].query_ball_point(x, cutoff, workers=worker_threads())
         counts = np.fromiter(map(len, lists), dtype=np.intp, count=m)
         total = int(counts.sum())
         if total == 0:
@@ -487,14 +487,6 @@ class PoseDensityStack:
         has = counts > 0
         out[has] = _logsumexp_segments(lk, counts) - 1.5 * np.log(2.0 * np.pi * dens.sigma_p**2)
         return out
-
-
-def _workers() -> int:
-    """KD-tree query threads: the cores this process may run on (1 when pinned)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return -1
 
 
 def _logsumexp_segments(values: FloatArray, counts: NDArray[np.intp]) -> FloatArray:

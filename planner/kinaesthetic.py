@@ -47,6 +47,7 @@ from scipy.spatial.transform import Rotation
 
 from rpgrip.host.spec import N_JOINTS, N_RP
 from rpgrip.host.spec import joint_limits as spec_joint_limits
+from rpgrip.host.threads import worker_threads
 from rpgrip.planner.collision_model import DEFAULT_BETA, DEFAULT_MAX_DISTANCE, SoftCollisionModel
 from rpgrip.planner.contact_model import DEFAULT_DELTA, DEFAULT_LAMBDA, contact_masses
 from rpgrip.planner.errors import EmptyCloudError, PlannerError
@@ -267,7 +268,9 @@ class _LinkCollisions:
         flat = poses.reshape(-1, 4, 4)
         li = np.tile(np.arange(nl), flat.shape[0] // nl)
         reach = self.radius[li] + self.coll.max_distance
-        d, _ = self.tree.query(flat[:, :3, 3], k=1, distance_upper_bound=reach.max(), workers=-1)
+        d, _ = self.tree.query(
+            flat[:, :3, 3], k=1, distance_upper_bound=reach.max(), workers=worker_threads()
+        )
         rows = np.flatnonzero(d <= reach)
         out = np.zeros(flat.shape[0])
         if rows.size:

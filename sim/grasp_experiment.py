@@ -584,15 +584,31 @@ def cached_demonstrations(
     except (OSError, ValueError):
         stored = {}
     records = stored.get("records", [])
-    if stored.get("key") == key and all(Path(r["path"]).is_file() for r in records
-                                         if r.get("path")):  # fmt: skip
+    if stored.get("key") == key and records and all(_recorded_intact(r) for r in records):
         log(f"using the {len(records)} demonstrations recorded before in {index.parent}")
         return records, True
+    if stored.get("key") == key:
+        log(f"the demonstrations in {index.parent} are missing or not those indexed: recording")
     log(f"recording {len(config.grasps)} demonstrations ({config.workers} workers)")
+    index.unlink(missing_ok=True)  # the files are about to change under it
     records = record_training(config, log)
     if all(r.get("path") for r in records):  # one that broke off is recorded again next time
+        for r in records:
+            r["sha256"] = _file_digest(r["path"])
         write_json_atomic(index, {"key": key, "records": records})
     return records, False
+
+
+def _recorded_intact(record: dict[str, Any]) -> bool:
+    """The demonstration file is there and is the one the index was written for
+    (a run that broke off, or another run in the folder, may have replaced it)."""
+    path, digest = record.get("path"), record.get("sha256")
+    if not path or not digest:
+        return False
+    try:
+        return _file_digest(path) == digest
+    except OSError:
+        return False
 
 
 def taught_grasps_for(config: ExperimentConfig) -> list[Any]:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from rpgrip.host.files import write_json_atomic
+from rpgrip.host.threads import worker_threads
 
 # kind -> "module:function" taking the payload dict and returning a JSON-able dict.
 JOB_KINDS: dict[str, str] = {
@@ -201,6 +202,7 @@ def selftest_job(payload: dict[str, Any]) -> dict[str, Any]:
         "pgid": os.getpgid(0),
         "threads": threading.active_count(),
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "query_threads": worker_threads(),
         "preloaded": all(m in sys.modules for m in PRELOAD),
     }
 

@@ -155,3 +155,17 @@ def test_summary_counts_per_training_grasp_and_reasons():
     assert s["optimised"]["rate"] == pytest.approx(2 / 3)
     table = format_table(s, ["g1", "g2"])
     assert "estimated" in table and "2/3" in table and "no feasible grasp 1" in table
+
+
+def test_a_cached_demonstration_is_reused_only_while_its_file_is_the_one_indexed(tmp_path):
+    from rpgrip.sim.grasp_experiment import _file_digest, _recorded_intact
+
+    demo = tmp_path / "grasp1.npz"
+    demo.write_bytes(b"the demonstration as recorded")
+    record = {"grasp": "grasp1", "path": str(demo), "sha256": _file_digest(demo)}
+    assert _recorded_intact(record)
+    demo.write_bytes(b"a later run's teaching of it")  # a run that broke off wrote over it
+    assert not _recorded_intact(record)
+    demo.unlink()
+    assert not _recorded_intact(record)
+    assert not _recorded_intact({"grasp": "grasp1", "path": str(demo)})  # an index of old

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+from rpgrip.host.threads import worker_threads
 from rpgrip.sim.jobs import PRELOAD, run_job, run_jobs
 
 
@@ -13,7 +14,7 @@ def test_jobs_fork_from_a_warm_server_with_one_blas_thread_each():
     before = os.environ.get("OPENBLAS_NUM_THREADS")
     a, b = run_jobs("selftest", [{}, {}], workers=2, timeout=120)
     assert a["preloaded"] and b["preloaded"], PRELOAD
-    assert a["blas_threads"] == "1"
+    assert a["blas_threads"] == "1" and a["query_threads"] == 1
     assert a["threads"] == 1  # nothing the server imported left a thread running
     assert a["pid"] != b["pid"] != os.getpid()
     assert a["pgid"] == a["pid"]  # its own process group: a time-out ends all it started
@@ -43,3 +44,10 @@ def test_a_crashing_job_is_a_recorded_failure_not_a_missing_one():
     assert all(r["crashed"].startswith("exit 1") and "TypeError" in r["crashed"] for r in out)
     unknown = run_job("no-such-kind", {}, timeout=60)
     assert "unknown job kind 'no-such-kind'" in unknown["crashed"]
+
+
+def test_library_calls_use_the_threads_omp_num_threads_allows(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert worker_threads() == 3
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert worker_threads() == len(os.sched_getaffinity(0))
