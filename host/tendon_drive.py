@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from rpgrip.host.dynamixel import DynamixelBus, Register
+from rpgrip.host.dynamixel.bus import TICK_WRAP_MS
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.errors import CommTimeout, DeviceNotConnected, RpgripError
 from rpgrip.host.files import FileFormatError, read_json, write_json_atomic
@@ -29,6 +30,27 @@ from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
 
 FILE_KIND = "rpgrip.tendon_drive"
 FILE_VERSION = 1
+
+
+POLL_S = 0.002  # s between the state reads of a wait
+WALL_SLACK = 10.0  # a wait gives up when the servos' clock runs this much slower
+
+
+class _ServoClock:
+    """Seconds of the servos' time since the first reading, from the first
+    servo's Realtime Tick (the tick wraps every 32.768 s; reads come every few
+    ms, so each step between two reads is taken modulo the wrap)."""
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self._ms = 0
+
+    def seconds(self, state: Mapping[int, TendonState]) -> float:
+        tick = state[min(state)].tick_ms
+        if self._last is not None:
+            self._ms += (tick - self._last) % TICK_WRAP_MS
+        self._last = tick
+        return self._ms / 1000.0
 
 
 class MotionTimeout(RpgripError):
@@ -122,6 +144,7 @@ class TendonState:
     velocity_rad_s: float
     current_a: float  # positive while pulling
     timestamp: float  # host time.monotonic() of the status packet
+    tick_ms: int = 0  # the servo's Realtime Tick (ms, wraps at TICK_WRAP_MS)
 
 
 @dataclass(frozen=True)
@@ -191,6 +214,7 @@ class TendonDrive:
                 velocity_rad_s=s.velocity_rad_s * t.direction,
                 current_a=s.current_a * t.direction,
                 timestamp=s.timestamp,
+                tick_ms=s.tick_ms,
             )
         return out
 
@@ -219,35 +243,56 @@ class TendonDrive:
     ) -> dict[int, str]:
         """Wait until each commanded tendon reached its goal or stalled.
 
-        Returns finger -> 'reached' | 'stalled'. Polls the bus (a condition with a
-        timeout, no bare sleep); on a lost bus, torque goes off before raising.
+        Returns finger -> 'reached' | 'stalled': quiet (below `stall_speed`) for
+        `settle_reads` reads in a row spanning at least as many poll periods of
+        the servos' time. Polls the bus (a condition with a timeout, no bare
+        sleep); on a lost bus, torque goes off before raising.
+
+        `timeout` counts the servos' clock (Realtime Tick, read with the state):
+        on hardware the wall clock's seconds, in a simulator its seconds, so a
+        simulation slowed by a busy machine is waited for as it runs. A clock
+        that falls behind the wall clock more than `WALL_SLACK` times (a stalled
+        simulator) ends the wait too.
         """
-        deadline = time.monotonic() + timeout
+        wall_deadline = time.monotonic() + WALL_SLACK * timeout + 5.0
+        servo_clock = _ServoClock()
         quiet = dict.fromkeys(self._last_goal, 0)
+        quiet_since: dict[int, float] = {}
         verdict: dict[int, str] = {}
+        settle_s = settle_reads * POLL_S
         while True:
             try:
                 state = self.state()
             except (CommTimeout, DeviceNotConnected):
                 self._torque_off_best_effort()
                 raise
+            now = servo_clock.seconds(state)
             for finger, (goal, _amps) in self._last_goal.items():
                 s = state[finger]
                 if abs(s.velocity_rad_s) < stall_speed:
                     quiet[finger] += 1
+                    quiet_since.setdefault(finger, now)
                 else:
                     quiet[finger] = 0
-                if quiet[finger] >= settle_reads:
+                    quiet_since.pop(finger, None)
+                if quiet[finger] >= settle_reads and now - quiet_since[finger] >= settle_s:
                     near = abs(s.motor_rad - goal) <= max(goal_tolerance, 0.02 * goal)
                     verdict[finger] = "reached" if near else "stalled"
                 else:
                     verdict.pop(finger, None)
             if len(verdict) == len(self._last_goal):
                 return dict(sorted(verdict.items()))
-            if time.monotonic() > deadline:
+            if now > timeout:
                 moving = sorted(set(self._last_goal) - set(verdict))
                 raise MotionTimeout(f"tendons of fingers {moving} still moving after {timeout} s")
-            time.sleep(0.002)  # pace the bus; the condition above is what ends the wait
+            if time.monotonic() > wall_deadline:
+                moving = sorted(set(self._last_goal) - set(verdict))
+                raise MotionTimeout(
+                    f"tendons of fingers {moving} not settled: the servos' clock advanced "
+                    f"{now:.2f} s while {WALL_SLACK * timeout + 5.0:.0f} s passed (is the "
+                    "simulator running?)"
+                )
+            time.sleep(POLL_S)  # pace the bus; the condition above is what ends the wait
 
     def torque_off(self) -> None:
         self.bus.set_torque(self._ids, False)

@@ -13,7 +13,7 @@ import contextlib
 import math
 import signal
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270
@@ -32,11 +32,15 @@ HOST_BUS_LATENCY_MS = 50.0
 
 
 def gripper_bus(
-    stops: Mapping[int, float | None] | None = None, drive: DriveConfig | None = None
+    stops: Mapping[int, float | None] | None = None,
+    drive: DriveConfig | None = None,
+    *,
+    tick_clock: Callable[[], float] | None = None,
 ) -> tuple[DynamixelEmulator, dict[int, FirstOrderPlant]]:
     """The gripper's servo bus: ids and models from the spec, each plant starting
     at the drive's open position; `stops` (servo id -> rad of winding from open)
-    puts an object in that finger's way."""
+    puts an object in that finger's way; `tick_clock`: what the servos' Realtime
+    Tick counts (default: the wall clock)."""
     drive = drive or DriveConfig.default()
     plants: dict[int, FirstOrderPlant] = {}
     servos = []
@@ -49,7 +53,10 @@ def gripper_bus(
             position=open_rad,
             stop_position=None if stop is None else open_rad + stop,
         )
-        servos.append(EmulatedServo(servo.servo_id, TABLES[servo.model], plants[servo.servo_id]))
+        servos.append(
+            EmulatedServo(servo.servo_id, TABLES[servo.model], plants[servo.servo_id],
+                          tick_clock=tick_clock)  # fmt: skip
+        )
     return DynamixelEmulator(servos), plants
 
 

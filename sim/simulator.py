@@ -153,9 +153,14 @@ class Simulator:
             arm = PybulletArmBackend(client, self.robot, arm_joint_indices(client, self.robot))
             loop = PhysicsLoop(client, time_step=TIME_STEP, real_time_factor=o.real_time_factor)
             server = self._stack.enter_context(ArmServer(arm, held=lambda: loop.paused))
+            # The servos' Realtime Tick counts sim time: the host's waits on the
+            # tendons count it too, so a slowed simulation is waited for as it runs.
             servos = [
                 EmulatedServo(
-                    s.servo_id, SERVO_TABLES[s.model], PybulletTendonPlant(physics, s.finger)
+                    s.servo_id,
+                    SERVO_TABLES[s.model],
+                    PybulletTendonPlant(physics, s.finger),
+                    tick_clock=lambda: loop.sim_time,
                 )
                 for s in o.spec.servos
             ]

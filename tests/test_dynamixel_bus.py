@@ -153,6 +153,7 @@ def test_sync_read_state_is_one_contiguous_sync_read(
         assert state[i].position == servo.get(Register.PRESENT_POSITION)
         assert state[i].current == servo.get(Register.PRESENT_CURRENT)
         assert state[i].velocity == servo.get(Register.PRESENT_VELOCITY)
+        assert state[i].tick_ms == servo.get(Register.REALTIME_TICK)  # the servo's clock too
     assert state[2].position_rad == pytest.approx(-600 * 2 * 3.14159265 / 4096, rel=1e-3)
     fast = bus.sync_read_state(IDS, fast=True)
     assert all(abs(fast[i].position - state[i].position) <= 2 for i in IDS)

@@ -4,6 +4,7 @@ DYNAMIXEL emulators (first-order servo plants; a position stop is an object)."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from rpgrip.host.files import FileFormatError
 from rpgrip.host.gripper import Gripper, RPNotLocked, UnsafeCommand
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import SENSOR_JOINTS
-from rpgrip.host.tendon_drive import DriveConfig, MotorCommand
+from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, MotorCommand
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus
 
@@ -114,3 +115,34 @@ def test_drive_config_file(tmp_path):
     (tmp_path / "dup.json").write_text(text)
     with pytest.raises(FileFormatError, match="one tendon per finger"):
         DriveConfig.load(tmp_path / "dup.json")
+
+
+def _rig_with_servo_clock(tick_clock):
+    bus, _ = gripper_bus({1: 2.0, 2: 2.5, 3: 3.0}, tick_clock=tick_clock)
+    sensors = SensorBoardEmulator()
+    return bus, sensors
+
+
+def test_a_wait_counts_the_servos_clock_so_a_slow_simulation_is_waited_for():
+    """Servos whose clock runs at a fifth of the wall clock (a simulator slowed by
+    a busy machine): the thumb's stroke takes longer on the wall clock than the
+    timeout allows, but not on the servos' clock, which is what counts."""
+    t0 = time.monotonic()
+    bus, sensors = _rig_with_servo_clock(lambda: (time.monotonic() - t0) / 5.0)
+    with sensors, bus:
+        ends = Endpoints(sensors.port, bus.path, bus_latency_ms=HOST_BUS_LATENCY_MS)
+        with Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal()) as gripper:
+            gripper.drive.command(MotorCommand(travel_m={0: 0.03}, current_a={0: 0.5}))
+            start = time.monotonic()
+            assert gripper.drive.wait_settled(timeout=1.0) == {0: "stalled"}
+            assert time.monotonic() - start > 1.0  # past the timeout on the wall clock
+
+
+def test_a_wait_on_servos_whose_clock_stands_still_ends_with_a_clear_error():
+    bus, sensors = _rig_with_servo_clock(lambda: 0.0)
+    with sensors, bus:
+        ends = Endpoints(sensors.port, bus.path, bus_latency_ms=HOST_BUS_LATENCY_MS)
+        with Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal()) as gripper:
+            gripper.drive.command(MotorCommand(travel_m={0: 0.02}, current_a={0: 0.5}))
+            with pytest.raises(MotionTimeout, match=r"servos' clock advanced 0\.00 s"):
+                gripper.drive.wait_settled(timeout=0.05)

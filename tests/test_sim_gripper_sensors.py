@@ -15,7 +15,7 @@ from rpgrip.host.spec import DEFAULT_SPEC, N_SENSORS, SENSOR_JOINTS, flexion_ind
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator, adc_counts
 from rpgrip.sim.gripper_physics import GripperPhysics
 from rpgrip.sim.models import write_gripper_urdf
-from rpgrip.sim.sensors import VREF_MV, JointSensors, SensorErrors
+from rpgrip.sim.sensors import NOISE_BLOCK_STEPS, VREF_MV, JointSensors, SensorErrors
 
 SPEC = DEFAULT_SPEC
 DEG = np.pi / 180
@@ -135,3 +135,17 @@ def test_noise_driven_by_the_physics_steps_depends_on_sim_time_not_on_readings()
         a.next_reading()
         steps.append(a.voltages(h) - a.ideal_mv(h))
     assert np.std(steps) == pytest.approx(errors.noise_mv, rel=0.1)
+
+
+def test_noise_drawn_in_blocks_is_the_one_draw_a_step_stream():
+    """Across block boundaries, step k's noise is the k-th draw of 8 from the
+    sensors' generator: drawing ahead changes no number."""
+    h = pose()
+    errors = SensorErrors(seed=5)
+    sensors = JointSensors(lambda: h, errors=errors)
+    reference = np.random.default_rng([errors.seed, 1])
+    for _ in range(2 * NOISE_BLOCK_STEPS + 7):
+        sensors.next_reading()
+        want = np.clip(sensors.ideal_mv(h) + errors.noise_mv * reference.standard_normal(8),
+                       0.0, VREF_MV)  # fmt: skip
+        assert np.array_equal(sensors.voltages(h), want)

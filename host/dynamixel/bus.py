@@ -3,7 +3,7 @@
     with DynamixelBus() as bus:
         bus.connect("/dev/serial/by-id/usb-FTDI_...", 1_000_000)
         bus.set_torque([1, 2, 3], True)
-        state = bus.sync_read_state([1, 2, 3])        # one sync read, 10 bytes per servo
+        state = bus.sync_read_state([1, 2, 3])        # one sync read, 16 bytes per servo
         bus.sync_write_goal_positions({1: 2048, 2: 1900, 3: 1900})
 
 The official dynamixel-sdk does the wire work (framing, CRC, timeouts); this layer
@@ -85,7 +85,10 @@ _LIMIT_REGISTERS = (
     Register.MAX_POSITION_LIMIT,
     Register.MIN_POSITION_LIMIT,
 )
-_STATE_FIRST, _STATE_LAST = Register.PRESENT_CURRENT, Register.PRESENT_POSITION
+# Realtime Tick (120) through Present Position (135): the servo's own clock comes
+# with its state, so waits can count the servos' time (in a simulation, its time).
+_STATE_FIRST, _STATE_LAST = Register.REALTIME_TICK, Register.PRESENT_POSITION
+TICK_WRAP_MS = 32768  # Realtime Tick counts milliseconds 0..32767
 _LATE_WINDOW_S = 0.25  # an answer later than this after its request is not waited for
 _BARRIER_LENGTHS = tuple(range(23, 47))  # read lengths only the barrier uses
 
@@ -104,6 +107,7 @@ class ServoState:
     current: int  # raw, 2.69 mA units (XM), signed
     timestamp: float  # time.monotonic() when the status packet was parsed
     table: ControlTable = field(repr=False, compare=False)
+    tick_ms: int = 0  # Realtime Tick: the servo's clock, ms, wraps at TICK_WRAP_MS
 
     @property
     def current_a(self) -> float:
@@ -487,8 +491,8 @@ class DynamixelBus:
             return {i: _decode_block(tables[i], address, raw[i][0]) for i in ids}
 
     def sync_read_state(self, ids: Iterable[int], *, fast: bool = False) -> dict[int, ServoState]:
-        """Present Current, Velocity and Position of `ids` in ONE sync read of the
-        contiguous block 126..135 (10 bytes per servo)."""
+        """Realtime Tick and Present Current, Velocity and Position of `ids` in ONE
+        sync read of the contiguous block 120..135 (16 bytes per servo)."""
         with self._lock:
             ids = list(ids)
             address, length, tables = self._common_span(ids, _STATE_FIRST, _STATE_LAST)
@@ -509,6 +513,7 @@ class DynamixelBus:
                     current=field_(Register.PRESENT_CURRENT),
                     timestamp=stamp,
                     table=t,
+                    tick_ms=field_(Register.REALTIME_TICK),
                 )
             return out
 

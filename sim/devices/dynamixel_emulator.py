@@ -136,7 +136,10 @@ class EmulatedServo:
         baud: int = 1_000_000,
         return_delay: int | None = None,
         overload_after_s: float | None = None,
+        tick_clock: Callable[[], float] | None = None,
     ) -> None:
+        """`tick_clock`: the clock Realtime Tick counts (the simulator's time, for
+        a servo in a simulation); None: the emulator's own clock."""
         if not 0 <= servo_id <= 252:
             raise ValueError(f"servo id {servo_id} is not 0..252")
         self.table = table
@@ -160,6 +163,8 @@ class EmulatedServo:
         self._turn_offset = 0  # pulses subtracted so Present Position is one-turn after boot
         self._registered: tuple[int, bytes] | None = None
         self._t_boot: float | None = None
+        self._tick_clock = tick_clock
+        self._tick_boot: float | None = None
         self._t_last: float | None = None
         self._saturated_s = 0.0
         self.reboots = 0
@@ -216,6 +221,9 @@ class EmulatedServo:
         """Step the plant to `now` and update the Present registers."""
         if self._t_boot is None:
             self._t_boot = now
+        tick_now = now if self._tick_clock is None else self._tick_clock()
+        if self._tick_boot is None:
+            self._tick_boot = tick_now
         state = self.plant.step(self.command(), now)
         sign = self._direction()
         t = self.table
@@ -228,7 +236,7 @@ class EmulatedServo:
         self._put_clamped(Register.PRESENT_CURRENT, raw_cur)
         moving = abs(raw_vel) > self.get(Register.MOVING_THRESHOLD)
         self._put(Register.MOVING, int(moving))
-        tick = int((now - self._t_boot) * 1000) % 32768
+        tick = int((tick_now - self._tick_boot) * 1000) % 32768
         self._put(Register.REALTIME_TICK, tick)
         self._put(Register.VELOCITY_TRAJECTORY, self.get(Register.GOAL_VELOCITY))
         self._put(Register.POSITION_TRAJECTORY, self.get(Register.GOAL_POSITION))
@@ -351,6 +359,7 @@ class EmulatedServo:
         self._saturated_s = 0.0
         self._fold_turns(now)
         self._t_boot = now
+        self._tick_boot = now if self._tick_clock is None else self._tick_clock()
         self.booting_until = now + reboot_time_s
         self.reboots += 1
         if self.persistent_errors:
