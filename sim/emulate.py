@@ -53,9 +53,9 @@ def gripper_bus(
             position=open_rad,
             stop_position=None if stop is None else open_rad + stop,
         )
+        plant = plants[servo.servo_id]
         servos.append(
-            EmulatedServo(servo.servo_id, TABLES[servo.model], plants[servo.servo_id],
-                          tick_clock=tick_clock)  # fmt: skip
+            EmulatedServo(servo.servo_id, TABLES[servo.model], plant, tick_clock=tick_clock)
         )
     return DynamixelEmulator(servos), plants
 

@@ -606,7 +606,7 @@ def _recorded_intact(record: dict[str, Any]) -> bool:
     if not path or not digest:
         return False
     try:
-        return _file_digest(path) == digest
+        return bool(_file_digest(path) == digest)
     except OSError:
         return False
 
