@@ -10,16 +10,19 @@ import os
 
 
 def _import_pybullet_quietly() -> None:
-    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(null, 1)
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
+    null = os.open(os.devnull, os.O_WRONLY)
+    for fd in saved:
+        os.dup2(null, fd)
     try:
         import pybullet  # noqa: F401
     finally:
-        # The banner sits in C's stdout buffer: flush it here, or every forked
-        # job would inherit it and print it when it exits.
+        # What C buffered meanwhile goes to /dev/null now, or every forked job
+        # would inherit it and print it when it exits.
         ctypes.CDLL(None).fflush(None)
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(null)
 
 
