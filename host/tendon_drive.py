@@ -57,6 +57,12 @@ class MotionTimeout(RpgripError):
     """A motion did not finish (reach its goal or stall) in time."""
 
 
+class ServoClockStalled(MotionTimeout):
+    """A wait ended because the servos' clock stood (nearly) still against the
+    wall clock: a stalled simulator or a servo that stopped counting, not a
+    tendon that kept moving."""
+
+
 @dataclass(frozen=True)
 class TendonConfig:
     """One tendon: which servo, how it is wound, how hard it may pull."""
@@ -287,7 +293,7 @@ class TendonDrive:
                 raise MotionTimeout(f"tendons of fingers {moving} still moving after {timeout} s")
             if time.monotonic() > wall_deadline:
                 moving = sorted(set(self._last_goal) - set(verdict))
-                raise MotionTimeout(
+                raise ServoClockStalled(
                     f"tendons of fingers {moving} not settled: the servos' clock advanced "
                     f"{now:.2f} s while {WALL_SLACK * timeout + 5.0:.0f} s passed (is the "
                     "simulator running?)"

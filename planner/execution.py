@@ -36,7 +36,7 @@ from rpgrip.host.errors import RpgripError
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
 from rpgrip.host.spec import GRASP_FRAME, N_JOINTS, N_RP
-from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.host.tendon_drive import MotionTimeout, MotorCommand, ServoClockStalled
 from rpgrip.planner.errors import EmptyCloudError, PlannerError
 from rpgrip.sim.scenes import TABLE_TOP_Z, Obstacle, Pose
 
@@ -243,8 +243,15 @@ def approach_open(
 
 def grip(gripper: Gripper, motor: MotorCommand, *, timeout: float = 6.0) -> dict[int, str]:
     """Close with the learned motor command; the RP joints must latch. Returns
-    the per-finger verdicts."""
-    verdict = gripper.grasp(motor, timeout=timeout)
+    the per-finger verdicts. Tendons that still move after `timeout` seconds of
+    the servos' clock (fingers sliding on or round the object) are a grip that
+    did not settle: an outcome of the grasp, not a device fault."""
+    try:
+        verdict = gripper.grasp(motor, timeout=timeout)
+    except ServoClockStalled:
+        raise
+    except MotionTimeout as exc:
+        raise GraspExecutionError(f"grip: {exc}", "grip not settled") from exc
     locked = gripper.rp_locked
     if not all(locked.values()):
         raise GraspExecutionError(

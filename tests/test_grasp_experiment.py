@@ -17,7 +17,8 @@ from rpgrip.sim.grasp_experiment import (
 from rpgrip.sim.objects import parse_object_line
 
 OUTCOMES = {"held", "slipped", "dropped", "collision", "no feasible grasp", "approach failed",
-            "RP not locked", "lift failed", "reconfiguration failed"}  # fmt: skip
+            "RP not locked", "lift failed", "reconfiguration failed",
+            "grip not settled"}  # fmt: skip
 
 
 def test_one_demonstration_one_object_one_trial(tmp_path):

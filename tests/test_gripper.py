@@ -146,3 +146,15 @@ def test_a_wait_on_servos_whose_clock_stands_still_ends_with_a_clear_error():
             gripper.drive.command(MotorCommand(travel_m={0: 0.02}, current_a={0: 0.5}))
             with pytest.raises(MotionTimeout, match=r"servos' clock advanced 0\.00 s"):
                 gripper.drive.wait_settled(timeout=0.05)
+
+
+@pytest.mark.parametrize("rig", [{1: None, 2: None, 3: None}], indirect=True)
+def test_a_grip_whose_tendons_keep_moving_is_an_outcome_not_a_device_fault(rig):
+    from rpgrip.planner.execution import GraspExecutionError, grip
+
+    gripper, _, _, _ = rig
+    slow = MotorCommand(travel_m={0: 0.09}, current_a={0: 0.3})  # a long stroke, nothing in it
+    with pytest.raises(GraspExecutionError) as info:
+        grip(gripper, slow, timeout=0.2)
+    assert info.value.stage == "grip not settled"
+    assert isinstance(info.value.__cause__, MotionTimeout)
