@@ -84,8 +84,13 @@ def _cmd_bench_compare(args: argparse.Namespace) -> int:
     c = compare_reports(load_report(args.first), load_report(args.second))
     print(json.dumps(c, indent=2))
     n = c["trials"]
-    same = ", ".join(f"{k} {v}/{n}" for k, v in c["identical"].items())
-    print(f"identical: {same}; outcomes agree in {c['outcomes_agree']}/{n}")
+    same = ", ".join(
+        f"{k} {v}/{c['compared'][k]}" + (f" ({n - c['compared'][k]} without, in both)"
+                                          if c["compared"][k] < n else "")
+        for k, v in c["identical"].items()
+    )  # fmt: skip
+    print(f"identical: {same}; held or not agrees in {c['outcomes_agree']}/{n}, "
+          f"the outcome with its reason in {c['reasons_agree']}/{n}")  # fmt: skip
     return 0
 
 

@@ -820,15 +820,21 @@ def compare_reports(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     common = [k for k in ta if k in tb]
     kinds = ("object_pose", "cloud", "candidates", "chosen")
     same = {k: 0 for k in kinds}
+    # Neither run got that far (no candidate at all, none chosen): nothing to compare.
+    absent = {k: 0 for k in kinds}
     differ: list[dict[str, Any]] = []
-    outcomes = 0
+    held = reasons = 0
     for key in common:
         fa, fb = ta[key].get("fingerprints", {}), tb[key].get("fingerprints", {})
         for k in kinds:
-            same[k] += bool(fa.get(k)) and fa.get(k) == fb.get(k)
+            if not fa.get(k) and not fb.get(k):
+                absent[k] += 1
+            else:
+                same[k] += fa.get(k) == fb.get(k)
         oa = "held" if ta[key]["success"] else ta[key]["reason"]
         ob = "held" if tb[key]["success"] else tb[key]["reason"]
-        outcomes += ta[key]["success"] == tb[key]["success"]
+        held += ta[key]["success"] == tb[key]["success"]
+        reasons += oa == ob
         if oa != ob or any(fa.get(k) != fb.get(k) for k in kinds):
             differ.append({"object": key[0], "pose": key[1], "model_set": key[2],
                            "outcomes": [oa, ob],
@@ -838,8 +844,10 @@ def compare_reports(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
         "trials": n,
         "only_in_one": len(ta) + len(tb) - 2 * n,
         "identical": same,
-        "outcomes_agree": outcomes,
-        "agreement": outcomes / n if n else None,
+        "compared": {k: n - absent[k] for k in kinds},
+        "outcomes_agree": held,  # held in both or in neither
+        "reasons_agree": reasons,  # the same outcome, failure reason included
+        "agreement": held / n if n else None,
         "differ": differ,
     }
 

@@ -169,3 +169,25 @@ def test_a_cached_demonstration_is_reused_only_while_its_file_is_the_one_indexed
     demo.unlink()
     assert not _recorded_intact(record)
     assert not _recorded_intact({"grasp": "grasp1", "path": str(demo)})  # an index of old
+
+
+def test_two_runs_compare_only_what_both_reached():
+    from rpgrip.sim.grasp_experiment import compare_reports
+
+    def trial(obj, reason, chosen):
+        fp = {"object_pose": "p", "cloud": "c", "candidates": "k"} | (
+            {"chosen": chosen} if chosen else {}
+        )
+        return {"object": obj, "pose": 0, "model_set": "optimised", "success": reason == "held",
+                "reason": reason, "fingerprints": fp}  # fmt: skip
+
+    a = {"trials": [trial("a", "held", "x"), trial("b", "no feasible grasp", None),
+                    trial("c", "dropped", "y"), trial("d", "dropped", "z")]}  # fmt: skip
+    b = {"trials": [trial("a", "held", "x"), trial("b", "no feasible grasp", None),
+                    trial("c", "collision", "y"), trial("d", "held", "w")]}  # fmt: skip
+    c = compare_reports(a, b)
+    assert c["identical"]["chosen"] == 2 and c["compared"]["chosen"] == 3  # b chose none, twice
+    assert c["identical"]["cloud"] == 4 == c["compared"]["cloud"]
+    assert (c["outcomes_agree"], c["reasons_agree"]) == (3, 2)
+    assert [d["object"] for d in c["differ"]] == ["c", "d"]
+    assert c["differ"][1]["differ"] == ["chosen"]
