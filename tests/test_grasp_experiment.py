@@ -38,8 +38,12 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     (trial,) = report["trials"]
     assert trial["reason"] in OUTCOMES, trial  # the pipeline ran; no crash, no device error
     # One demonstration read through the nominal sensor model may leave no
-    # candidate that meets its enclosure rule: then none was ranked at all.
-    assert (trial["candidates"] > 0) == (trial["reason"] != "no feasible grasp"), trial
+    # candidate that meets its enclosure rule (none ranked at all), or only
+    # candidates the arm cannot reach collision-free: both are no feasible grasp.
+    if trial["candidates"] == 0:
+        assert trial["reason"] == "no feasible grasp", trial
+    elif trial["reason"] == "no feasible grasp":
+        assert "is reachable collision-free" in trial["message"], trial
     assert trial["seconds"]["plan"] > 0 and trial["seconds"]["total"] > trial["seconds"]["plan"]
     if trial["reason"] != "no feasible grasp":
         assert trial["grasp_name"] == "grasp1"
