@@ -60,7 +60,8 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     # The instrument: what the seed must repeat is fingerprinted, the pace is
     # reported, and the hand's ceiling and the demonstrations are reused.
     assert set(trial["fingerprints"]) >= {"object_pose", "cloud"}
-    assert trial["achieved_rtf"] > 0
+    if trial["reason"] != "no feasible grasp":  # the physics runs once a grasp is chosen
+        assert trial["achieved_rtf"] > 0
     (placed,) = report["ceiling"]
     assert [t["grasps"] for t in placed["types"]] == [[1]]
     assert placed["types"][0]["reason"] in OUTCOMES, placed
