@@ -204,13 +204,25 @@ def reachable(arm: Arm, h_w: ArrayLike, h_c: ArrayLike) -> Reachability:
             )
         except PlanningFailed as exc:
             last = exc
+            if _out_of_reach(exc.__cause__):
+                break
             continue
         except IKFailed as exc:
             last = PlanningFailed(f"grasp pose: {exc}", "ik")
+            if _out_of_reach(exc):
+                break
             continue
         return Reachability(pose, lift, q_pre, q_grasp)
     assert last is not None
     raise last
+
+
+def _out_of_reach(exc: BaseException | None) -> bool:
+    """The IK's best position was further from the pose than any clearance lift
+    moves it: a raised pose is out of reach too (the lifts clear the table, they
+    do not bring a pose within reach), so trying them would only cost time
+    (31 IK starts each, ~0.5 s)."""
+    return isinstance(exc, IKFailed) and exc.residual > CLEARANCE_LIFTS[-1] + 0.005
 
 
 def choose_grasp(arm: Arm, candidates: Sequence[object]) -> tuple[int, Reachability]:

@@ -30,13 +30,18 @@
 4. The RP angles are read from the sensors and compared with the plan's
    targets; `ReconfigurationFailed` if one is off by more than the tolerance.
 
-Push speed. The push keeps its pace (`push_speed`, half the arm's limits,
-while the contact-free moves run at full speed): the joint being pushed
-follows the palm within 0.5 deg at that pace in the simulator, and the
-other, unlatched, RP joint creeps while a
-finger presses on the post (pybullet's solver lets its friction motor leak,
-measured 4 deg over a 60 deg push at a tenth of the limits, stopping at each
-waypoint; 0.2 deg with one steady profile at half), so time in contact costs.
+Pace. Every move of a plan runs at the arm's velocity limits, with
+`acceleration` and `jerk` times the arm's acceleration and jerk limits (2x
+and 4x by default: 4 rad/s^2 and 40 rad/s^3 on the default `MotionLimits`,
+which are set for moves into and with a grasped object). Nothing here carries
+an object, and time in contact costs: the unlatched RP joint that is not
+pushed creeps while a finger presses on the post (pybullet's solver lets its
+friction motor leak: measured 4 deg over a 60 deg push at a tenth of the
+limits, stopping at each waypoint; 0.2 deg with one steady profile at half
+the limits; 0.06 deg at the defaults). `rpgrip bench reconfigure` (the
+default sequence): 18.9 s a reconfiguration at half the limits for the
+contact lines and the push, 10.6 s at the defaults, the pushed joints within
+0.6 and 0.33 deg of their targets, every latch at its target tooth.
 
 Locking the new angles (tensioning the tendons) is the caller's next step:
 the grasp closes the hand, and the latches engage at the nearest tooth.
@@ -103,8 +108,10 @@ class ExecutionOptions:
 
     tolerance: float = 2.5 * DEG  # half a latch tooth: the latch then locks at the target tooth
     speed: float = 1.0  # of the arm's MotionLimits, for contact-free moves
-    contact_speed: float = 0.5  # of the arm's MotionLimits, the lines into and out of contact
-    push_speed: float = 0.5  # of the arm's MotionLimits, for the push itself
+    contact_speed: float = 1.0  # of the arm's MotionLimits, the lines into and out of contact
+    push_speed: float = 1.0  # of the arm's MotionLimits, for the push itself
+    acceleration: float = 2.0  # times the arm's acceleration limits, every move (module doc)
+    jerk: float = 4.0  # times the arm's jerk limits, every move
     blend: float = 0.15  # rad, corner rounding of the contact-free runs (joint space)
     contact_obstacles: tuple[str, ...] = ("fixture",)  # what a push is meant to touch
     plan_timeout: float = 2.0  # s, OMPL for the first approach
@@ -362,7 +369,12 @@ class _Runner:
     def __init__(self, arm: Arm, options: ExecutionOptions, h_c: ArrayLike) -> None:
         self.arm = arm
         self.options = options
-        base = arm.planner.limits
+        arm_limits = arm.planner.limits
+        base = MotionLimits(
+            arm_limits.velocity,
+            arm_limits.acceleration * options.acceleration,
+            arm_limits.jerk * options.jerk,
+        )
         # Contact-free moves: the whole cell. Lines into, along and out of the post
         # contact: the cell without the fixture, which the pushed finger touches on
         # purpose (the checker would refuse the push). Only the fixture goes: during

@@ -27,7 +27,7 @@ from rpgrip.host.motion import (
     dense_times,
 )
 from rpgrip.host.motion_bench import random_free_configuration
-from rpgrip.host.spec import GRASP_FRAME
+from rpgrip.host.spec import GRASP_FRAME, N_JOINTS
 from rpgrip.planner.errors import PlannerError
 from rpgrip.sim.scenes import get_scene, scene_obstacles
 from rpgrip.sim.simulator import HOME_Q, SimOptions, Simulator
@@ -249,3 +249,32 @@ def test_the_target_is_avoided_on_transits_but_not_reached_into(arm: ArmModel):
     assert motion.target_checker is motion.checker and motion.checker.is_valid(q_in)
     with pytest.raises(PlannerError):
         object_obstacle(np.full((3, 3), np.nan))
+
+
+def test_a_grasp_out_of_reach_is_refused_without_trying_the_clearance_lifts(arm: ArmModel):
+    """The lifts raise a grasp by millimetres to clear the table; a pose the IK
+    misses by decimetres is out of reach raised too, so one IK (31 starts) decides."""
+    from rpgrip.planner.execution import CLEARANCE_LIFTS, reachable
+
+    class Parked(Arm):
+        q = property(lambda self: np.array(HOME_Q))  # the arm at rest: no driver needed
+
+    motion = Parked(None, model=arm, obstacles=OBSTACLES)  # type: ignore[arg-type]
+    calls: list[float] = []
+    real_ik = arm.ik
+
+    def counting_ik(pose, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(float(np.asarray(pose)[2, 3]))
+        return real_ik(pose, *args, **kwargs)
+
+    far = np.eye(4)
+    far[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    far[:3, 3] = [1.6, 0.0, 0.2]  # twice the arm's reach from its base
+    try:
+        arm.ik = counting_ik  # type: ignore[method-assign]
+        with pytest.raises(PlanningFailed) as info:
+            reachable(motion, far, np.zeros(N_JOINTS))
+    finally:
+        del arm.ik
+    assert info.value.reason == "ik" and "residual" in str(info.value)
+    assert len(calls) == 1 < len(CLEARANCE_LIFTS)

@@ -53,6 +53,8 @@ from rpgrip.sim.devices.pty_port import PtyPort
 VREF_MV = 5000.0
 FIRMWARE_VERSION = (0, 1, 0)
 DEFAULT_CONFIG = Config(rate_hz=100, cutoff_dhz=100, channel_mask=0xFF)
+IDLE_WAIT_S = 0.01  # s, the longest the board sleeps (stop and reset requests wait this long)
+HOST_CLOSED_POLL_S = 0.002  # s, its poll while the host's side of the port is closed
 
 # Pin voltages in millivolts at a time in seconds: the plant seam the
 # pybullet simulator fills with joint angles turned into sensor voltages.
@@ -208,6 +210,7 @@ class SensorBoardEmulator:
         watchdog_reset_at: float | None = None
         pty = self._pty
         assert pty is not None
+        ready = host_closed = False  # the last wait ended on a readable pty; it gave nothing
 
         def send(msg: Message) -> None:
             nonlocal seq
@@ -230,7 +233,9 @@ class SensorBoardEmulator:
             period = 1.0 / config.rate_hz
             # Commands.
             bad_before = decoder.bad_frames
-            for frame in decoder.feed(pty.read_available()):
+            received = pty.read_available()
+            host_closed = ready and not received
+            for frame in decoder.feed(received):
                 reply, rejected = self._handle(frame, config, streaming, now - boot_time)
                 if self.faults.reply_delay_s:
                     time.sleep(self.faults.reply_delay_s)
@@ -288,8 +293,18 @@ class SensorBoardEmulator:
             if counters != reported and now - last_status >= 0.1:
                 send(Status(flags, *(min(c, 0xFFFF) for c in counters)))
                 reported, flags, last_status = counters, StatusFlag(0), now
-            next_due = tick0 + tick * (1.0 / config.rate_hz) if streaming else now + 0.002
-            self._stop.wait(max(0.0, min(next_due - time.monotonic(), 0.002)))
+            # Sleep until the next sample or reset is due, or the host sends a
+            # command. With the host's side closed the pty reads as ready (EIO)
+            # and gives nothing: then sleep instead of selecting.
+            next_due = tick0 + tick * (1.0 / config.rate_hz) if streaming else now + IDLE_WAIT_S
+            if watchdog_reset_at is not None:
+                next_due = min(next_due, watchdog_reset_at)
+            wait = max(0.0, min(next_due - time.monotonic(), IDLE_WAIT_S))
+            if host_closed:
+                self._stop.wait(min(wait, HOST_CLOSED_POLL_S))
+                ready = False
+            else:
+                ready = pty.wait_readable(wait)
         return ResetCause.POWER_ON
 
     def _handle(
