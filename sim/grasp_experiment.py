@@ -151,6 +151,10 @@ class TrialResult:
     # capture, the cloud, the ranked candidates and the chosen grasp's pose.
     fingerprints: dict[str, str] = field(default_factory=dict)
     achieved_rtf: float | None = None  # the physics' achieved real-time factor
+    longest_step_s: float | None = None  # wall s of the slowest physics step (a stall)
+    longest_step_at_s: float | None = None  # and the sim time it ended at
+    longest_gap_s: float | None = None  # wall s between two steps, not paused
+    longest_gap_at_s: float | None = None  # and the sim time it began at
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -290,7 +294,12 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                 res.reason, res.message = "device error", f"{type(exc).__name__}: {exc}"
     finally:
         if sim.loop is not None:
-            res.achieved_rtf = round(sim.loop.stats()["achieved_rtf"], 2)
+            stats = sim.loop.stats()
+            res.achieved_rtf = round(stats["achieved_rtf"], 2)
+            res.longest_step_s = round(stats["longest_step_s"], 3)
+            res.longest_step_at_s = round(stats["longest_step_at_s"], 3)
+            res.longest_gap_s = round(stats["longest_gap_s"], 3)
+            res.longest_gap_at_s = round(stats["longest_gap_at_s"], 3)
         sim.stop()
         res.seconds["total"] = round(time.perf_counter() - t_all, 3)
     return res

@@ -92,6 +92,9 @@ class PhysicsLoop:
         self._time_cond = threading.Condition(threading.Lock())
         self._time_waiters = 0
         self._callbacks: tuple[StepCallback, ...] = ()
+        self._longest_step = (0.0, 0.0)  # wall s, at sim time s
+        self._longest_gap = (0.0, 0.0)  # wall s between two steps, at sim time s
+        self._last_step = (0.0, -1)  # when the last step ended (wall), in which epoch
         self._steps = 0
         self._stop = threading.Event()
         self._run_allowed = threading.Event()  # cleared while paused
@@ -203,12 +206,22 @@ class PhysicsLoop:
 
     # --- stepping -------------------------------------------------------------
     def _one_step(self) -> None:
-        """Caller holds the lock."""
+        """Caller holds the lock. Keeps the longest step (wall s, pybullet and the
+        callbacks) and the longest wait between two steps not paused on purpose,
+        with their sim times: either, at a second, stalls every device the
+        simulator stands in for."""
+        t0 = time.monotonic()
+        if self._last_step[1] == self._epoch and t0 - self._last_step[0] > self._longest_gap[0]:
+            self._longest_gap = (t0 - self._last_step[0], self.sim_time)
         self._step_fn()
         self._steps += 1
         t = self._steps * self.time_step
         for cb in self._callbacks:
             cb(t)
+        end = time.monotonic()
+        if end - t0 > self._longest_step[0]:
+            self._longest_step = (end - t0, t)
+        self._last_step = (end, self._epoch)
 
     def step(self, n: int = 1) -> float:
         """Step `n` times in the caller's thread (only while the loop is not
@@ -218,6 +231,7 @@ class PhysicsLoop:
         with self._lock:
             for _ in range(n):
                 self._one_step()
+            self._last_step = (0.0, -1)  # a caller's pace: no gaps to keep
         return self.sim_time
 
     def start(self, *, paused: bool = False) -> PhysicsLoop:
@@ -226,6 +240,7 @@ class PhysicsLoop:
             raise RuntimeError("PhysicsLoop already running")
         self.error = None
         self._stop.clear()
+        self._last_step = (0.0, -1)
         if paused:
             self._run_allowed.clear()
             self._paused_since = time.monotonic()
@@ -318,6 +333,10 @@ class PhysicsLoop:
             "achieved_rtf": steps * self.time_step / wall if wall > 0 else 0.0,
             "late_resets": float(self._late_resets),
             "paused_wall_s": paused,
+            "longest_step_s": self._longest_step[0],
+            "longest_step_at_s": self._longest_step[1],
+            "longest_gap_s": self._longest_gap[0],
+            "longest_gap_at_s": self._longest_gap[1],
         }
 
     def __enter__(self) -> PhysicsLoop:
