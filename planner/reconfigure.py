@@ -39,9 +39,10 @@ pushed creeps while a finger presses on the post (pybullet's solver lets its
 friction motor leak: measured 4 deg over a 60 deg push at a tenth of the
 limits, stopping at each waypoint; 0.2 deg with one steady profile at half
 the limits; 0.06 deg at the defaults). `rpgrip bench reconfigure` (the
-default sequence): 18.9 s a reconfiguration at half the limits for the
-contact lines and the push, 10.6 s at the defaults, the pushed joints within
-0.6 and 0.33 deg of their targets, every latch at its target tooth.
+default sequence, alone on a 2-core machine): 18.9 s a reconfiguration at half
+the arm's limits for the contact lines and the push, 10.2 s at the defaults,
+the pushed joints within 0.6 and 0.34 deg of their targets, every latch at its
+target tooth.
 
 Locking the new angles (tensioning the tendons) is the caller's next step:
 the grasp closes the hand, and the latches engage at the nearest tooth.
