@@ -155,6 +155,7 @@ class TrialResult:
     longest_step_at_s: float | None = None  # and the sim time it ended at
     longest_gap_s: float | None = None  # wall s between two steps, not paused
     longest_gap_at_s: float | None = None  # and the sim time it began at
+    stalls: list[str] = field(default_factory=list)  # every thread's stack in a stall
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -190,6 +191,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     from rpgrip.planner.reconfiguration import ReconfigurationError
     from rpgrip.planner.reconfigure import reconfigure
     from rpgrip.sim.judge import lift_and_hold
+    from rpgrip.sim.loop import StallWatch
     from rpgrip.sim.simulator import SimOptions, Simulator
 
     res = TrialResult(spec.object_label, spec.pose, spec.seed, spec.model_set)
@@ -213,6 +215,8 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                        home_q=tuple(CAPTURE_Q), real_time_factor=spec.real_time_factor)
         )  # fmt: skip
         sim.start(paused=True)
+        assert sim.loop is not None
+        watch = StallWatch(sim.loop).start()
     try:
         name = sim.object_names()[0]
         snap = Path(spec.snapshot_dir) if spec.snapshot_dir else None
@@ -293,6 +297,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
             except RpgripError as exc:
                 res.reason, res.message = "device error", f"{type(exc).__name__}: {exc}"
     finally:
+        res.stalls = watch.stop()
         if sim.loop is not None:
             stats = sim.loop.stats()
             res.achieved_rtf = round(stats["achieved_rtf"], 2)

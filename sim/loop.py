@@ -351,6 +351,67 @@ class PhysicsLoop:
         self.stop(raise_error=exc is None)
 
 
+class StallWatch:
+    """While open, a thread that snapshots every thread's stack when `loop` has
+    gone `threshold` wall seconds without a step it was not told to skip (paused
+    or stopped): what kept the physics from running, for a trial's report. At
+    most `keep` snapshots, one per stall."""
+
+    def __init__(self, loop: PhysicsLoop, threshold: float = 0.5, keep: int = 3) -> None:
+        self.loop = loop
+        self.threshold = threshold
+        self.keep = keep
+        self.stalls: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall-watch", daemon=True)
+
+    def _stalled_for(self) -> float:
+        loop = self.loop
+        last, epoch = loop._last_step
+        if epoch != loop._epoch or not loop.running or loop.paused:
+            return 0.0
+        return time.monotonic() - last
+
+    def _run(self) -> None:
+        import sys
+        import traceback
+
+        reported = False
+        while not self._stop.wait(0.05) and len(self.stalls) < self.keep:
+            idle = self._stalled_for()
+            if idle <= self.threshold:
+                reported = False
+                continue
+            if reported:
+                continue
+            reported = True
+            names = {t.ident: t.name for t in threading.enumerate()}
+            lines = [f"no step for {idle:.2f} s at sim time {self.loop.sim_time:.3f} s"]
+            for ident, frame in sys._current_frames().items():
+                if ident == threading.get_ident():
+                    continue
+                lines.append(f"thread {names.get(ident, ident)}:")
+                lines.extend(s.rstrip() for s in traceback.format_stack(frame)[-6:])
+            self.stalls.append("\n".join(lines))
+
+    def start(self) -> StallWatch:
+        self._thread.start()
+        return self
+
+    def stop(self) -> list[str]:
+        """Stop watching; the snapshots taken."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        return self.stalls
+
+    def __enter__(self) -> StallWatch:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 def bench_loop(seconds: float = 2.0, repeats: int = 3) -> dict[str, Any]:
     """Steps/s of a bare KUKA iiwa in DIRECT mode: raw `stepSimulation` in a
     plain loop, this loop at RTF 0 without callbacks, and with an idle arm server

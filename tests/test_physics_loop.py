@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import threading
 
-from rpgrip.sim.loop import PhysicsLoop
+from rpgrip.sim.loop import PhysicsLoop, StallWatch
 
 SLOW_AT_STEP = 10
 SLOW_S = 0.05
@@ -35,3 +35,30 @@ def test_the_slowest_step_and_the_longest_wait_are_kept():
     assert stats["longest_gap_s"] >= SLOW_S
     assert 0.0 < stats["longest_step_at_s"] <= loop.sim_time
     assert 0.0 < stats["longest_gap_at_s"] <= loop.sim_time
+
+
+def test_a_stall_is_caught_with_the_stack_of_the_thread_that_caused_it():
+    """A thread that holds the physics lock past the threshold shows up in the
+    snapshot, by name and by the function it was in."""
+    loop = PhysicsLoop(-1, time_step=DT, real_time_factor=0.0, step_fn=lambda: None)
+    released = threading.Event()
+
+    def hog_the_physics() -> None:
+        with loop.locked():
+            released.wait(30.0)
+
+    with loop, StallWatch(loop, threshold=0.05) as watch:
+        assert loop.wait_until(10 * DT, timeout=30.0)
+        hog = threading.Thread(target=hog_the_physics, name="hog")
+        hog.start()
+        try:
+            deadline = threading.Event()
+            for _ in range(600):  # up to 30 s on a busy machine, ends on the first snapshot
+                if watch.stalls:
+                    break
+                deadline.wait(0.05)
+        finally:
+            released.set()
+            hog.join()
+    assert watch.stalls, "no stall seen in 30 s"
+    assert "thread hog:" in watch.stalls[0] and "hog_the_physics" in watch.stalls[0]
