@@ -223,6 +223,14 @@ class PhysicsLoop:
             self._longest_step = (end - t0, t)
         self._last_step = (end, self._epoch)
 
+    def seconds_without_step(self) -> float:
+        """Wall seconds since the last step while the loop runs, not paused on
+        purpose (0 while paused, stopped or not yet stepped since a resume)."""
+        last, epoch = self._last_step
+        if epoch != self._epoch or not self.running or self.paused:
+            return 0.0
+        return time.monotonic() - last
+
     def step(self, n: int = 1) -> float:
         """Step `n` times in the caller's thread (only while the loop is not
         running); returns the sim time."""
@@ -365,20 +373,13 @@ class StallWatch:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="stall-watch", daemon=True)
 
-    def _stalled_for(self) -> float:
-        loop = self.loop
-        last, epoch = loop._last_step
-        if epoch != loop._epoch or not loop.running or loop.paused:
-            return 0.0
-        return time.monotonic() - last
-
     def _run(self) -> None:
         import sys
         import traceback
 
         reported = False
         while not self._stop.wait(0.05) and len(self.stalls) < self.keep:
-            idle = self._stalled_for()
+            idle = self.loop.seconds_without_step()
             if idle <= self.threshold:
                 reported = False
                 continue

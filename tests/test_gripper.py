@@ -17,7 +17,7 @@ from rpgrip.host.files import FileFormatError
 from rpgrip.host.gripper import Gripper, RPNotLocked, UnsafeCommand
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import SENSOR_JOINTS
-from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, MotorCommand
+from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, MotorCommand, ServoClockStalled
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus
 
@@ -144,7 +144,7 @@ def test_a_wait_on_servos_whose_clock_stands_still_ends_with_a_clear_error():
         ends = Endpoints(sensors.port, bus.path, bus_latency_ms=HOST_BUS_LATENCY_MS)
         with Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal()) as gripper:
             gripper.drive.command(MotorCommand(travel_m={0: 0.02}, current_a={0: 0.5}))
-            with pytest.raises(MotionTimeout, match=r"servos' clock advanced 0\.00 s"):
+            with pytest.raises(ServoClockStalled, match=r"servos' clock advanced 0\.00 s"):
                 gripper.drive.wait_settled(timeout=0.05)
 
 
@@ -157,4 +157,5 @@ def test_a_grip_whose_tendons_keep_moving_is_an_outcome_not_a_device_fault(rig):
     with pytest.raises(GraspExecutionError) as info:
         grip(gripper, slow, timeout=0.2)
     assert info.value.stage == "grip not settled"
-    assert isinstance(info.value.__cause__, MotionTimeout)
+    cause = info.value.__cause__
+    assert isinstance(cause, MotionTimeout) and not isinstance(cause, ServoClockStalled)

@@ -296,7 +296,7 @@ class SensorBoardEmulator:
             # Sleep until the next sample or reset is due, or the host sends a
             # command. With the host's side closed the pty reads as ready (EIO)
             # and gives nothing: then sleep instead of selecting.
-            next_due = tick0 + tick * (1.0 / config.rate_hz) if streaming else now + IDLE_WAIT_S
+            next_due = tick0 + tick * period if streaming else now + IDLE_WAIT_S
             if watchdog_reset_at is not None:
                 next_due = min(next_due, watchdog_reset_at)
             wait = max(0.0, min(next_due - time.monotonic(), IDLE_WAIT_S))
