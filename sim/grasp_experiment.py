@@ -412,11 +412,13 @@ def record_training(
     # An operator repeats a demonstration that broke off (a device error): attempts=2.
     records = run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
                        attempts=2, on_done=done)  # fmt: skip
-    # ... and teaches again a grasp that did not hold its object (a new seed: the
-    # object settles, and the sensors read, a little differently), up to TEACHINGS.
+    # ... and teaches again a grasp that did not hold its object, or that broke off
+    # twice (the approach met the object: a planning failure repeats with the
+    # same seed), with a new seed: the object settles, and the sensors read, a
+    # little differently; up to TEACHINGS.
     earlier: dict[int, list[str]] = {i: [] for i in range(len(payloads))}
     for teaching in range(1, TEACHINGS):
-        again = [i for i, r in enumerate(records) if r.get("path") and not r.get("held")]
+        again = [i for i, r in enumerate(records) if not r.get("held")]
         if not again:
             break
         log(
@@ -430,7 +432,8 @@ def record_training(
                           attempts=2, on_done=functools.partial(_done_of, again, done))  # fmt: skip
         for i, r in zip(again, redone, strict=True):
             if r.get("path"):  # the new teaching is kept, the earlier one noted
-                earlier[i].append(str(records[i].get("reason", "")))
+                before = records[i]
+                earlier[i].append(str(before.get("reason") or f"crashed: {before.get('crashed')}"))
                 records[i] = r
             else:  # it broke off: the earlier teaching stays, the crash is noted
                 earlier[i].append(f"crashed: {r.get('crashed', '')}")
@@ -581,6 +584,7 @@ def cached_demonstrations(
     model and set of taught grasps, then reused (the records say which)."""
     from rpgrip.sim.ceiling import collision_shape_key
     from rpgrip.sim.objects import object_set
+    from rpgrip.sim.teaching import TEACHING_VERSION
 
     sensor = sensor_model_path(config, log)
     key = {
@@ -589,6 +593,7 @@ def cached_demonstrations(
         "firmware": config.firmware,
         "sensor_model": None if sensor is None else _file_digest(sensor),
         "taught": [repr(g) for g in taught_grasps_for(config)],
+        "placement": TEACHING_VERSION,
         "objects": [(o.to_line(), collision_shape_key(o.to_line())) for o in object_set("train")],
     }
     key = json.loads(json.dumps(key))  # as it reads back from the file (tuples are lists)

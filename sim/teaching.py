@@ -52,6 +52,7 @@ from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
+TEACHING_VERSION = 2  # bump when the scripted operator places or records differently
 FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
 # m, open fingertips above the table at the lowest: the planner's clearance rule
 # with 1 mm to spare, so that every taught grasp meets the rule it teaches.
@@ -221,7 +222,10 @@ def record_demonstration(
     sim.turn_rp_joints_by_hand([float(np.radians(a)) for a in taught.rp_deg])
     h_c_open = gripper.joint_state().h_c
     arm.set_hand(h_c_open)
-    grasp_pose = taught.palm_pose(sim.object_pose(name), float(sim.object_aabb(name)[1][2]))
+    # The operator sees the object's top by eye: its surface from above, not the
+    # bounding box (pybullet's is up to 14 mm higher on a rotated hull).
+    top = float(sim.object_seen_from_above(name)[:, 2].max())
+    grasp_pose = taught.palm_pose(sim.object_pose(name), top)
     log(f"{taught.name}: {taught.description}")
     arm.approach(grasp_pose, PREGRASP_OFFSET)
     if snapshots is not None:
