@@ -40,7 +40,11 @@ FloatArray = NDArray[np.float64]
 
 DEFAULT_BETA = 100.0  # 1/m
 DEFAULT_GAMMA = 1.0
-DEFAULT_MAX_DISTANCE = 0.02  # m
+# m: "just behind" the seen surface. Farther, a hand point may as well lie on the
+# unseen side of the object: with 20 mm, the demonstrated envelopes and the rim
+# pinch cost 38-143 nats on their own (kinaesthetically corrected) clouds, more
+# than all their contact terms, so the planner put envelopes over the objects.
+DEFAULT_MAX_DISTANCE = 0.01
 # The support plane is solid, not a guess from one view: ten times as stiff
 # (1 mm costs as much as 1 cm behind the seen surface).
 DEFAULT_PLANE_BETA = 1000.0  # 1/m

@@ -208,3 +208,18 @@ def test_bad_input_typed_errors(
     m = learn_contact_model(features, demo, hand, hand.link_index("f0_l1"))
     with pytest.raises(EmptyCloudError):
         query_density(m, empty, np.random.default_rng(0))
+
+
+def test_only_points_just_behind_the_seen_surface_collide() -> None:
+    """A single view says nothing of what lies far behind it (the unseen underside
+    that an envelope's fingertips wrap): 5 mm behind a seen face costs, 15 mm
+    does not (the demonstrated envelopes scored -130 nats on their own clouds
+    when 20 mm counted)."""
+    g = np.linspace(-0.03, 0.03, 31)
+    pts = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    cloud = np.column_stack([pts, np.zeros(len(pts))])  # a seen face, normal +z
+    col = SoftCollisionModel(cloud, np.tile([0.0, 0.0, 1.0], (len(cloud), 1)))
+    behind = col.depths(np.array([[0.0, 0.0, -0.005], [0.0, 0.0, -0.015], [0.0, 0.0, 0.004]]))
+    assert behind[0] == pytest.approx(0.005)
+    assert behind[1] == 0.0 and behind[2] == 0.0
+    assert col.max_distance <= 0.01
