@@ -25,7 +25,9 @@ query densities Q_i (eq. 5) of its links are built; then
    and h_c, with a temperature and step sizes falling geometrically; at the end
    of each stage only the best `keep` fraction (by the best state each sample
    has reached) goes on. The best score over the stages is monotone;
-4. rank, optional arm feasibility filter (h_w) -> bool, the top K.
+4. rank, optional arm feasibility filter (h_w) -> bool, the top K, distinct:
+   a candidate within 1 cm and 20 degrees of a better one of its grasp is left
+   out (the arm reaches all copies of a peak or none).
 
 With an enclosure check (`rpgrip.planner.enclosure`), samples are constrained:
 the open hand's approach must not land a finger on the object, and a grasp whose
@@ -77,6 +79,11 @@ DEFAULT_QUERY_KERNELS = 2000  # per link (FACTS: 5k-15k; fewer keeps a query fas
 # of poses near the density (measured on the tests' object), 3-5x faster.
 DEFAULT_CUTOFF = 4.0
 DEFAULT_SAMPLES = 1000  # initial samples (Golem: 10k-50k; fewer here, numpy on one core)
+# Ranked candidates of one grasp closer than this are one option: the top K
+# holds distinct ones (annealing leaves clusters of near-copies of a peak, and
+# when the arm cannot reach one it reaches none of its copies).
+DISTINCT_POSITION = 0.01  # m
+DISTINCT_ANGLE = 20.0 * DEG  # rad
 DEFAULT_STAGES = 3
 DEFAULT_STEPS = 20  # annealing steps per stage
 DEFAULT_KEEP = 0.1  # top fraction kept per stage (Golem: top 10 %)
@@ -86,6 +93,15 @@ _UNENCLOSED_PENALTY = 1e9  # ranks a sample breaking the enclosure rule after al
 DEFAULT_HALVE_EVERY: int | None = 5  # successive halving in a stage (generate_grasps): 2x fewer
 # stage-1 evaluations; best objective on the bench queries 27.0 vs 26.9 without
 FLOOR_MARGIN = 30.0  # nats below the lowest sampled kernel peak: floor of a link term
+
+
+def _near(a: FloatArray, b: FloatArray) -> bool:
+    """Two wrist poses of one grasp that the arm would take as the same: within
+    DISTINCT_POSITION and DISTINCT_ANGLE of each other."""
+    if np.linalg.norm(a[:3, 3] - b[:3, 3]) >= DISTINCT_POSITION:
+        return False
+    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return bool(cos > np.cos(DISTINCT_ANGLE))
 
 
 class GraspOptimisationError(PlannerError):
@@ -474,6 +490,14 @@ def generate_grasps(
 
     ok = encloses(g, h_w, h_c)
     best_ok = ok.copy()
+    # Samples dropped on the way keep their best states: the ranking at the end
+    # draws its distinct options from them too (the last stage holds only ~top_k).
+    shelf: list[tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]] = []
+
+    def shelve(rows: NDArray[np.intp]) -> None:
+        if rows.size:
+            shelf.append((g[rows], best_w[rows], best_c[rows], best_s[rows], best_ok[rows]))
+
     total_steps = max(1, stages * steps)
     k_step = 0
 
@@ -487,7 +511,9 @@ def generate_grasps(
             if halve_every and stage < stages - 1 and step and step % halve_every == 0:
                 half = max(n_keep, (g.shape[0] + 1) // 2)
                 if half < g.shape[0]:
-                    order = np.argsort(-rank_key(best_s, best_ok), kind="stable")[:half]
+                    ranked = np.argsort(-rank_key(best_s, best_ok), kind="stable")
+                    shelve(ranked[half:])
+                    order = ranked[:half]
                     g, h_w, h_c, score = g[order], h_w[order], h_c[order], score[order]
                     best_w, best_c, best_s = best_w[order], best_c[order], best_s[order]
                     ok, best_ok = ok[order], best_ok[order]
@@ -530,7 +556,9 @@ def generate_grasps(
         rep.seconds.append(time.perf_counter() - ts)
         ts = time.perf_counter()
         if stage < stages - 1:
-            order = np.argsort(-rank_key(best_s, best_ok), kind="stable")[:n_keep]
+            ranked = np.argsort(-rank_key(best_s, best_ok), kind="stable")
+            shelve(ranked[n_keep:])
+            order = ranked[:n_keep]
             g, best_w, best_c, best_s = g[order], best_w[order], best_c[order], best_s[order]
             best_ok = best_ok[order]
             h_w, h_c, score, ok = best_w.copy(), best_c.copy(), best_s.copy(), best_ok.copy()
@@ -538,17 +566,27 @@ def generate_grasps(
     rep.enclosing = (
         int(best_ok.sum()) if enclosure is not None else -1
     )  # final samples meeting the rule
+    if shelf:
+        g, best_w, best_c, best_s, best_ok = (
+            np.concatenate([now, *(part[k] for part in shelf)])
+            for k, now in enumerate((g, best_w, best_c, best_s, best_ok))
+        )
     order = np.argsort(-rank_key(best_s, best_ok), kind="stable")
-    _, con, cfg, coll = obj.terms(g, best_w, best_c)
     kept: list[int] = []
     for i in order:
         if len(kept) >= top_k:
             break
         if not np.isfinite(best_s[i]) or not best_ok[i]:
             continue
+        if any(g[j] == g[i] and _near(best_w[j], best_w[i]) for j in kept):
+            continue  # the same grasp again: the ranks go to distinct options
         if feasible is not None and not feasible(best_w[i]):
             continue
         kept.append(int(i))
+    rows = np.asarray(kept, dtype=np.intp)
+    con = cfg = coll = np.zeros(0)
+    if kept:
+        _, con, cfg, coll = obj.terms(g[rows], best_w[rows], best_c[rows])
     depth = cut = clear = np.full(len(kept), np.nan)
     if enclosure is not None and kept:
         # The returned grasps' open-hand figures, in one vectorised call each.
@@ -564,10 +602,10 @@ def generate_grasps(
                 name=grasps[gi].name,
                 h_w=best_w[i].copy(),
                 h_c=best_c[i].copy(),
-                log_likelihood=float(con[i] + cfg[i] + coll[i]),
-                log_contact=float(con[i]),
-                log_config=float(cfg[i]),
-                log_collision=float(coll[i]),
+                log_likelihood=float(con[k] + cfg[k] + coll[k]),
+                log_contact=float(con[k]),
+                log_config=float(cfg[k]),
+                log_collision=float(coll[k]),
                 link_log_q=obj.link_terms(gi, best_w[i], best_c[i]),
                 motor=grasps[gi].motor,
                 enclosure=float(depth[k]),

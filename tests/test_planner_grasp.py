@@ -159,6 +159,18 @@ def test_moved_object_moves_the_grasp(
     assert dp < 0.010 and ang < 20.0, (dp, ang)
 
 
+def test_ranked_candidates_are_distinct_options(
+    features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
+) -> None:
+    """Annealing leaves near-copies of a peak; the top K holds distinct ones."""
+    out = generate_grasps([grasp], features, hand, np.random.default_rng(3), **FAST)
+    assert len(out) > 1
+    for i, a in enumerate(out):
+        for b in out[:i]:
+            dp, ang = pose_error(a.h_w, b.h_w)
+            assert dp >= 0.01 or ang >= 20.0, (dp, ang)
+
+
 def test_infeasible_everywhere_raises(
     features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
 ) -> None:
