@@ -168,28 +168,36 @@ class Gripper:
         )
 
     # --- motion -----------------------------------------------------------
-    def motion_timeout(self, command: MotorCommand) -> float:
+    def motion_timeout(self, command: MotorCommand, *, in_step: bool = False) -> float:
         """How long `command` may take to settle: MOTION_MARGIN_S plus 1.5 x the
         time the slowest commanded servo needs to wind from where it is to its goal
-        at its no-load speed (a free thumb winds its full travel in ~3 s)."""
+        at its no-load speed, or in step at the drive's in-step pace (a free thumb
+        winds its full travel in ~3 s, ~5 s in step)."""
         now = self.drive.state()
         worst = 0.0
         for finger, travel in command.travel_m.items():
             t = self._drive_config.tendon(finger)
             servo = next(s for s in self.spec.servos if s.finger == finger)
             turn = abs(travel - now[finger].travel_m) / t.pulley_radius_m
-            worst = max(worst, turn / servo.motor.no_load_speed)
+            speed = servo.motor.no_load_speed
+            if in_step:
+                speed = min(speed, self.drive.in_step_speed())
+            worst = max(worst, turn / speed)
         return MOTION_MARGIN_S + 1.5 * worst
 
-    def grasp(self, command: MotorCommand, timeout: float | None = None) -> dict[int, str]:
+    def grasp(
+        self, command: MotorCommand, timeout: float | None = None, *, in_step: bool = True
+    ) -> dict[int, str]:
         """Wind the tendons as `command` says; returns finger -> 'reached' | 'stalled'.
 
-        Waits until every tendon reached its goal or stalled; `timeout` (None: as
-        long as the servos need, `motion_timeout`) raises MotionTimeout."""
+        The tendons wind in step (`TendonDrive.command`): fingers and thumb reach
+        the object together rather than the faster fingers shoving it onto the
+        thumb. Waits until every tendon reached its goal or stalled; `timeout`
+        (None: as long as the servos need, `motion_timeout`) raises MotionTimeout."""
         self._refuse_if_unlocking(command)
         if timeout is None:
-            timeout = self.motion_timeout(command)
-        self.drive.command(command)
+            timeout = self.motion_timeout(command, in_step=in_step)
+        self.drive.command(command, in_step=in_step)
         verdict = self.drive.wait_settled(timeout)
         self.tendons()  # refresh the lock state at the final tension
         return verdict
@@ -213,7 +221,7 @@ class Gripper:
             travel_m={t.finger: 0.0 for t in tendons},
             current_a={t.finger: 0.3 * t.current_limit_a for t in tendons},
         )
-        return self.grasp(cmd, timeout)
+        return self.grasp(cmd, timeout, in_step=False)
 
     release = open
 

@@ -26,13 +26,19 @@ from rpgrip.host.dynamixel.bus import TICK_WRAP_MS
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.errors import CommTimeout, DeviceNotConnected, RpgripError
 from rpgrip.host.files import FileFormatError, read_json, write_json_atomic
-from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
+from rpgrip.host.spec import DEFAULT_SPEC, SERVO_MODELS, GripperSpec
 
 FILE_KIND = "rpgrip.tendon_drive"
 FILE_VERSION = 1
 
 
 POLL_S = 0.002  # s between the state reads of a wait
+# Closing in step (`TendonDrive.command(in_step=True)`): every servo's Profile
+# Velocity is this share of the slowest one's no-load speed (the thumb's
+# XM540-W270: 30 rpm), a pace each keeps at a grip's current. Without it the
+# fingers' XM430s wind about 1.8 times faster than the thumb at the same effort,
+# touch first and shove the object onto it.
+IN_STEP_SPEED_SHARE = 0.6
 WALL_SLACK = 10.0  # a wait gives up when the servos' clock runs this much slower
 
 
@@ -172,6 +178,7 @@ class TendonDrive:
         self.config = config or DriveConfig.default()
         self._ids = [t.servo_id for t in self.config.tendons]
         self._last_goal: dict[int, tuple[float, float]] = {}
+        self._profiled = True  # unknown after power-up: the first command writes it
 
     def setup(self) -> None:
         """Put every servo in current-based position mode with its limits; torque on.
@@ -224,10 +231,23 @@ class TendonDrive:
             )
         return out
 
-    def command(self, cmd: MotorCommand) -> None:
-        """Send travel goals and current caps, clamped to each tendon's limits."""
+    def command(self, cmd: MotorCommand, *, in_step: bool = False) -> None:
+        """Send travel goals and current caps, clamped to each tendon's limits.
+
+        `in_step`: the commanded tendons wind at one pace (`in_step_speed`, the
+        servos' Profile Velocity), so that the fingers and the thumb close
+        together; otherwise each servo goes as fast as its current lets it."""
         currents: dict[int, int] = {}
         positions: dict[int, int] = {}
+        if in_step or self._profiled:
+            speed = self.in_step_speed() if in_step else 0.0
+            profile = {}
+            for finger in cmd.travel_m:
+                t = self.config.tendon(finger)
+                raw = self.bus.table(t.servo_id)[Register.PROFILE_VELOCITY].from_si(speed)
+                profile[t.servo_id] = max(raw, 1) if in_step else 0  # 0: no limit
+            self.bus.sync_write(Register.PROFILE_VELOCITY, profile)
+            self._profiled = in_step
         for finger, travel in cmd.travel_m.items():
             t = self.config.tendon(finger)
             amps = min(max(float(cmd.current_a[finger]), 0.0), t.current_limit_a)
@@ -239,6 +259,11 @@ class TendonDrive:
             self._last_goal[finger] = (motor, amps)
         self.bus.sync_write_goal_currents(currents)
         self.bus.sync_write_goal_positions(positions)
+
+    def in_step_speed(self) -> float:
+        """The motor speed (rad/s) all tendons keep when closing in step."""
+        slowest = min(SERVO_MODELS[t.model].no_load_speed for t in self.config.tendons)
+        return IN_STEP_SPEED_SHARE * slowest
 
     def wait_settled(
         self,

@@ -280,6 +280,7 @@ _TWO_PI = 2.0 * math.pi
 _PULSE_RAD = _TWO_PI / 4096.0  # 4096 pulses per revolution
 _RPM_UNIT = 0.229  # rev/min per unit
 _RPM_RAD_S = _RPM_UNIT * _TWO_PI / 60.0
+_ACCEL_UNIT = 214.577  # rev/min^2 per unit (Profile Acceleration)
 _CURRENT_MA = 2.69  # mA per unit
 _E, _R = Area.EEPROM, Area.RAM
 _RO, _RW = Access.R, Access.RW
@@ -322,7 +323,8 @@ _pwm: _Units = {"unit": "%", "scale": 0.113}
 _delay: _Units = {"unit": "us", "scale": 2.0, "si_unit": "s", "si_scale": 2e-6}
 _watchdog: _Units = {"unit": "ms", "scale": 20.0, "si_unit": "s", "si_scale": 0.02}
 _tick: _Units = {"unit": "ms", "scale": 1.0, "si_unit": "s", "si_scale": 1e-3}
-_accel: _Units = {"unit": "rev/min^2", "scale": 214.577}
+_accel: _Units = {"unit": "rev/min^2", "scale": _ACCEL_UNIT, "si_unit": "rad/s^2",
+                  "si_scale": _ACCEL_UNIT * _TWO_PI / 3600.0}  # fmt: skip
 _signed: _Units = {"signed": True}
 _goal_pwm: _Units = {**_pwm, **_signed, "limit": Limit(Register.PWM_LIMIT)}
 _goal_current: _Units = {**_current, **_signed, "limit": Limit(Register.CURRENT_LIMIT)}

@@ -207,6 +207,9 @@ class EmulatedServo:
         goal_raw = self.get(Register.GOAL_POSITION) - self.get(Register.HOMING_OFFSET)
         goal_raw += self._turn_offset
         pwm_limit = max(1, self.get(Register.PWM_LIMIT))
+        # Drive Mode bit 2 selects a time-based profile (the registers then hold
+        # milliseconds); only the velocity-based one, the default, is modelled.
+        velocity_based = not self.get(Register.DRIVE_MODE) & 4
         return PlantCommand(
             torque_enabled=bool(self.get(Register.TORQUE_ENABLE)),
             mode=OperatingMode(self.get(Register.OPERATING_MODE)),
@@ -215,6 +218,10 @@ class EmulatedServo:
             goal_current=sign * self._si(Register.GOAL_CURRENT),
             current_limit=self._si(Register.CURRENT_LIMIT),
             goal_pwm=sign * self.get(Register.GOAL_PWM) / pwm_limit,
+            profile_velocity=self._si(Register.PROFILE_VELOCITY) if velocity_based else 0.0,
+            profile_acceleration=(
+                self._si(Register.PROFILE_ACCELERATION) if velocity_based else 0.0
+            ),
         )
 
     def refresh(self, now: float) -> None:

@@ -32,6 +32,11 @@ class PlantCommand:
     goal_current: float  # A, signed; the current cap in current-based position mode
     current_limit: float  # A, Current Limit (38)
     goal_pwm: float = 0.0  # -1..1 of PWM Limit
+    # The position modes' motion profile (velocity-based, Drive Mode bit 2 clear):
+    # the setpoint runs to a new goal at most this fast (rad/s; 0: no limit)...
+    profile_velocity: float = 0.0
+    # ... speeding up and slowing down at most this hard (rad/s^2; 0: a step).
+    profile_acceleration: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,9 @@ class FirstOrderPlant:
     short of the goal (P control) or, if the load exceeds ``kt*i_max``, is pushed
     back; at `stop_position` (an object in the fingers) it stops advancing while the
     current saturates at ``i_max``: the tendon stall the host must detect.
+    In the position modes a Profile Velocity (and Acceleration) moves the setpoint
+    to the goal at most that fast (a trapezoid), as the servos' velocity-based
+    profile does; 0 (the default) is a step to the goal.
     Current mode applies the goal current; velocity mode tracks the goal velocity
     within Current Limit; PWM mode is treated as a current fraction of stall.
     With torque off the current is 0 and a load back-drives the shaft.
@@ -104,6 +112,10 @@ class FirstOrderPlant:
         self.damping = 0.25 * motor.stall_torque / motor.no_load_speed  # N m s / rad
         self.kp = self.damping / (motor.torque_constant * time_constant)  # A / rad
         self._t: float | None = None
+        # The motion profile's setpoint (position modes with a Profile Velocity or
+        # Acceleration): where it is and how fast it moves.
+        self._setpoint: float | None = None
+        self._setpoint_velocity = 0.0
 
     @classmethod
     def for_model(cls, model_name: str, **kw: Any) -> FirstOrderPlant:
@@ -155,11 +167,22 @@ class FirstOrderPlant:
         # velocity and PWM modes) is the same all through the call.
         fixed = None if position_law else self._current(command, self.position, self.velocity)
         goal = command.goal_position
+        profiled = position_law and (
+            command.profile_velocity > 0.0 or command.profile_acceleration > 0.0
+        )
+        if not profiled:
+            self._setpoint = None
+        elif self._setpoint is None:  # a profile starts where the shaft is
+            self._setpoint, self._setpoint_velocity = self.position, 0.0
+        target = goal  # a new goal mid-profile: the setpoint turns from where it is
         x_eq = goal - load / (kt * kp)
         relax = min(1.0, dt / self.time_constant)
         stop = self.stop_position
         x, velocity = self.position, self.velocity
         for _ in range(steps):
+            if profiled:
+                goal = self._profile_step(command, target, dt)
+                x_eq = goal - load / (kt * kp)
             i = max(-i_max, min(i_max, kp * (goal - x))) if fixed is None else fixed
             if position_law and abs(i) < i_max:
                 # Linear region: relax toward the equilibrium without overshooting it.
@@ -175,6 +198,31 @@ class FirstOrderPlant:
             x = x_new
         self.position, self.velocity = x, velocity
         self.current = max(-i_max, min(i_max, kp * (goal - x))) if fixed is None else fixed
+
+    def _profile_step(self, command: PlantCommand, goal: float, dt: float) -> float:
+        """Advance the motion profile's setpoint by `dt` towards `goal`: at most
+        Profile Velocity, speeding up and slowing down at Profile Acceleration
+        (a trapezoid; a step where it is 0). Returns the setpoint."""
+        assert self._setpoint is not None
+        sp, sv = self._setpoint, self._setpoint_velocity
+        err = goal - sp
+        if err == 0.0:
+            self._setpoint_velocity = 0.0
+            return sp
+        direction = 1.0 if err > 0 else -1.0
+        v_cap = command.profile_velocity if command.profile_velocity > 0 else math.inf
+        a = command.profile_acceleration
+        if a > 0:
+            # As fast as it may go and still stop on the goal.
+            target = direction * min(v_cap, math.sqrt(2.0 * a * abs(err)))
+            sv += max(-a * dt, min(a * dt, target - sv))
+        else:
+            sv = direction * min(v_cap, abs(err) / dt)
+        sp += sv * dt
+        if (goal - sp) * direction <= 0:  # reached (or passed) the goal
+            sp, sv = goal, 0.0
+        self._setpoint, self._setpoint_velocity = sp, sv
+        return sp
 
 
 _POSITION_MODES = (
