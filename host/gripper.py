@@ -186,14 +186,16 @@ class Gripper:
         return MOTION_MARGIN_S + 1.5 * worst
 
     def grasp(
-        self, command: MotorCommand, timeout: float | None = None, *, in_step: bool = True
+        self, command: MotorCommand, timeout: float | None = None, *, in_step: bool = False
     ) -> dict[int, str]:
         """Wind the tendons as `command` says; returns finger -> 'reached' | 'stalled'.
 
-        The tendons wind in step (`TendonDrive.command`): fingers and thumb reach
-        the object together rather than the faster fingers shoving it onto the
-        thumb. Waits until every tendon reached its goal or stalled; `timeout`
-        (None: as long as the servos need, `motion_timeout`) raises MotionTimeout."""
+        `in_step`: the tendons wind at one pace (`TendonDrive.command`), so that
+        fingers and thumb reach the object together instead of the faster
+        fingers first (off by default: on the grasp benchmark it held fewer,
+        see `IN_STEP_SPEED_SHARE`). Waits until every tendon reached its goal or
+        stalled; `timeout` (None: as long as the servos need, `motion_timeout`)
+        raises MotionTimeout."""
         self._refuse_if_unlocking(command)
         if timeout is None:
             timeout = self.motion_timeout(command, in_step=in_step)
@@ -221,7 +223,7 @@ class Gripper:
             travel_m={t.finger: 0.0 for t in tendons},
             current_a={t.finger: 0.3 * t.current_limit_a for t in tendons},
         )
-        return self.grasp(cmd, timeout, in_step=False)
+        return self.grasp(cmd, timeout)
 
     release = open
 

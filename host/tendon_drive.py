@@ -36,8 +36,11 @@ POLL_S = 0.002  # s between the state reads of a wait
 # Closing in step (`TendonDrive.command(in_step=True)`): every servo's Profile
 # Velocity is this share of the slowest one's no-load speed (the thumb's
 # XM540-W270: 30 rpm), a pace each keeps at a grip's current. Without it the
-# fingers' XM430s wind about 1.8 times faster than the thumb at the same effort,
-# touch first and shove the object onto it.
+# fingers' XM430s wind about 1.8 times faster than the thumb at the same effort
+# and touch first. Measured on the grasp benchmark (test, seed 0, with the
+# demonstrations taught in step too) it did not help: the ceiling 41/60 (42
+# without), the estimated models held fewer; so grasps do not close in step
+# unless asked (`Gripper.grasp(in_step=True)`).
 IN_STEP_SPEED_SHARE = 0.6
 WALL_SLACK = 10.0  # a wait gives up when the servos' clock runs this much slower
 

@@ -253,12 +253,11 @@ def approach_open(
         raise GraspExecutionError(f"approach: {exc}", "approach failed") from exc
 
 
-def grip(gripper: Gripper, motor: MotorCommand, *, timeout: float | None = None) -> dict[int, str]:
-    """Close in step with the learned motor command; the RP joints must latch.
-    Returns the per-finger verdicts. Tendons that still move after `timeout`
-    seconds of the servos' clock (None: what the command needs, with a margin,
-    `Gripper.motion_timeout`), fingers sliding on or round the object, are a
-    grip that did not settle: an outcome of the grasp, not a device fault."""
+def grip(gripper: Gripper, motor: MotorCommand, *, timeout: float = 6.0) -> dict[int, str]:
+    """Close with the learned motor command; the RP joints must latch. Returns
+    the per-finger verdicts. Tendons that still move after `timeout` seconds of
+    the servos' clock (fingers sliding on or round the object) are a grip that
+    did not settle: an outcome of the grasp, not a device fault."""
     try:
         verdict = gripper.grasp(motor, timeout=timeout)
     except ServoClockStalled:
@@ -282,7 +281,7 @@ def approach_and_grip(
     motor: MotorCommand,
     *,
     offset: float = PREGRASP_OFFSET,
-    grip_timeout: float | None = None,
+    grip_timeout: float = 6.0,
 ) -> dict[int, str]:
     """`approach_open`, then `grip`. Returns the per-finger verdicts."""
     approach_open(arm, h_w, h_c, offset=offset)

@@ -99,7 +99,7 @@ def bench_reconfigure(
                         raise
                     report, error = exc.report, str(exc)
             pushed = sim.true_joint_angles()[:2]
-            gripper.close(effort=0.4)
+            gripper.close(effort=0.4, timeout=6.0)
             t0 = sim.loop.sim_time
             sim.loop.wait_until(t0 + 1.0, timeout=20.0)
             locked = sim.true_joint_angles()[:2]

@@ -79,7 +79,7 @@ def top_grasp(
     move(arm, palm_ik(sim, [x, y, 0.30]), 2.0)
     for z in (0.22, 0.18, palm_height):
         move(arm, palm_ik(sim, [x, y, z]), 1.5)
-    trial.verdict = gripper.close(effort=effort)
+    trial.verdict = gripper.close(effort=effort, timeout=6.0)
     trial.rp_locked = gripper.rp_locked
     js = gripper.joint_state()
     truth = sim.true_joint_angles()

@@ -52,7 +52,7 @@ from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
-TEACHING_VERSION = 3  # bump when the scripted operator places, grips or records differently
+TEACHING_VERSION = 2  # bump when the scripted operator places, grips or records differently
 FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
 # m, open fingertips above the table at the lowest: the planner's clearance rule
 # with 1 mm to spare, so that every taught grasp meets the rule it teaches.
@@ -231,7 +231,7 @@ def record_demonstration(
     if snapshots is not None:
         sim.snapshot_object(Path(snapshots) / f"{taught.name}_before.png", name)
     command = grip_command(gripper, taught.effort, taught.travel)
-    rec.verdict = gripper.grasp(command)
+    rec.verdict = gripper.grasp(command, timeout=6.0)
     rec.rp_locked = dict(gripper.rp_locked)
     state = gripper.joint_state()
     truth = sim.true_joint_angles()
