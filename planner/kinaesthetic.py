@@ -59,13 +59,9 @@ FloatArray = NDArray[np.float64]
 DEG = np.pi / 180.0
 # Weight of the collision term. Masses are fractions of the unit object weight
 # (a touching link holds ~0.05-0.3); a link sunk 1 mm over ~10 of its sample points
-# has W ~ 1 and so costs zeta. On the tests' object, zeta 0.02 let the optimiser
-# buy mass with mm-deep penetration; 0.5 bought clearance with contact instead:
-# on the benchmark's demonstrations it halved the cup wall pinch's mass (0.40 ->
-# 0.16) and left two of its links touching, where 0.1 keeps 0.34 and all four,
-# with collisions of 0.1 (the paper: the optimisation removes almost all
-# collisions and raises every demonstration's contact mass).
-DEFAULT_ZETA = 0.1
+# has W ~ 1 and so costs 0.5, about a link's contact. On the tests' object, zeta
+# 0.02 let the optimiser buy mass with mm-deep penetration; 0.5 keeps it clear.
+DEFAULT_ZETA = 0.5
 DEFAULT_STEPS = 30
 DEFAULT_SAMPLES = 128
 DEFAULT_ELITE_FRACTION = 0.1

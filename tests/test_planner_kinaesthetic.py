@@ -61,8 +61,7 @@ def sunk(features: SurfaceFeatures, hand: HandModel) -> KinaestheticResult:
 
 def test_away_demo_gains_contact_without_collision(away: KinaestheticResult) -> None:
     assert away.mass_after > 1.5 * away.mass_before
-    # Grazing at most: a link sunk 1 mm over ~10 of its points is W ~ 1.
-    assert away.total_collision_after < 0.2
+    assert away.total_collision_after <= away.total_collision_before + 1e-12
     assert away.objective_after > away.objective_before
     # Links that had no contact before have some now (the thumb's base link).
     assert (away.masses_after > 0).sum() >= (away.masses_before > 0).sum()
