@@ -32,7 +32,7 @@ from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.contact_model import ContactModelError
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.enclosure import EnclosureCheck
-from rpgrip.planner.grasp_optimisation import OptimisationReport, generate_grasps
+from rpgrip.planner.grasp_optimisation import OptimisationReport, generate_grasps, pose_error
 from rpgrip.planner.hand import HandModel
 from rpgrip.planner.model import learn_model, plan_grasps
 from rpgrip.sim.scenes import TABLE_TOP_Z
@@ -198,12 +198,6 @@ def _training(source: str, seed: int, hand: HandModel) -> list[Demonstration]:
     return demos
 
 
-def _pose_error(a: FloatArray, b: FloatArray) -> tuple[float, float]:
-    """Distance (m) and angle (deg) between two poses."""
-    ang = Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(ang))
-
-
 def _recall(model: Any, demos: list[Demonstration], seed: int, settings: dict[str, Any]) -> Any:
     """Quality on known answers: plan on each demonstration's own cloud (untimed);
     is the demonstrated grasp ranked first, and how far is its best candidate from
@@ -215,14 +209,14 @@ def _recall(model: Any, demos: list[Demonstration], seed: int, settings: dict[st
             rng=np.random.default_rng(seed + 500 + k), **settings,
         )  # fmt: skip
         mine = [c for c in out if c.grasp == k]
-        dp, ang = _pose_error(mine[0].h_w, d.h_w) if mine else (None, None)
+        dp, ang = pose_error(mine[0].h_w, d.h_w) if mine else (None, None)
         rows.append(
             {
                 "grasp": k,
                 "top_is_demonstrated": out[0].grasp == k,
                 "rank": next((i for i, c in enumerate(out) if c.grasp == k), None),
                 "position_error_m": dp,
-                "angle_error_deg": ang,
+                "angle_error_deg": None if ang is None else float(np.degrees(ang)),
                 "best_log_likelihood": out[0].log_likelihood,
             }
         )

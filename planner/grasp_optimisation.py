@@ -95,13 +95,17 @@ DEFAULT_HALVE_EVERY: int | None = 5  # successive halving in a stage (generate_g
 FLOOR_MARGIN = 30.0  # nats below the lowest sampled kernel peak: floor of a link term
 
 
+def pose_error(a: FloatArray, b: FloatArray) -> tuple[float, float]:
+    """Distance (m) and angle (rad) between two poses (4x4)."""
+    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def _near(a: FloatArray, b: FloatArray) -> bool:
     """Two wrist poses of one grasp that the arm would take as the same: within
     DISTINCT_POSITION and DISTINCT_ANGLE of each other."""
-    if np.linalg.norm(a[:3, 3] - b[:3, 3]) >= DISTINCT_POSITION:
-        return False
-    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return bool(cos > np.cos(DISTINCT_ANGLE))
+    distance, angle = pose_error(a, b)
+    return distance < DISTINCT_POSITION and angle < DISTINCT_ANGLE
 
 
 class GraspOptimisationError(PlannerError):

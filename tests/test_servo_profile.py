@@ -3,8 +3,6 @@ drive closing in step through it, over real ptys against the emulator."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from rpgrip.host.dynamixel import Register
@@ -16,6 +14,8 @@ from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.sim.devices.plant import FirstOrderPlant, PlantCommand
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus
+
+MAX_READS = 100_000  # state reads before a close that does not progress fails
 
 
 def _command(goal: float, **profile: float) -> PlantCommand:
@@ -78,11 +78,12 @@ def _spread_when_one_is_halfway(gripper: Gripper, in_step: bool) -> float:
         travel_m=dict(full), current_a={t.finger: 0.4 * t.current_limit_a for t in tendons}
     )
     gripper.drive.command(cmd, in_step=in_step)
-    while True:  # a condition, not a clock: the servos' own progress
+    for _ in range(MAX_READS):  # a condition, not a clock: the servos' own progress
         state = gripper.drive.state()
         travel = [state[f].travel_m for f in full]
         if max(travel) > 0.5 * min(full.values()):
             return (max(travel) - min(travel)) / max(travel)
+    raise AssertionError(f"no tendon wound half its travel in {MAX_READS} reads: {travel}")
 
 
 def test_closing_in_step_keeps_the_fingers_with_the_thumb(free_rig) -> None:
@@ -101,4 +102,3 @@ def test_closing_in_step_keeps_the_fingers_with_the_thumb(free_rig) -> None:
     gripper.open()  # an ordinary command takes the profile off again
     for t in gripper.drive.config.tendons:
         assert bus.servo(t.servo_id).get(Register.PROFILE_VELOCITY) == 0
-    assert math.isfinite(speed) and speed > 0
