@@ -21,7 +21,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from rpgrip.host.dynamixel import DynamixelBus, Register
+from rpgrip.host.dynamixel import (
+    TICKS_PER_TURN,
+    DynamixelBus,
+    Register,
+    rad_to_ticks,
+    ticks_to_rad,
+)
 from rpgrip.host.dynamixel.bus import TICK_WRAP_MS
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.errors import CommTimeout, DeviceNotConnected, RpgripError
@@ -79,7 +85,7 @@ class TendonConfig:
     finger: int
     servo_id: int
     model: str
-    open_position: int  # raw servo position (4096 per turn) with the finger open
+    open_position: int  # raw servo position (TICKS_PER_TURN a turn) with the finger open
     travel_rad: float  # servo angle from open to fully wound
     current_limit_a: float  # hard cap on the pull, written to Current Limit too
     pulley_radius_m: float = DEFAULT_SPEC.drive_pulley_radius
@@ -90,8 +96,8 @@ class TendonConfig:
             raise ValueError(f"finger must be 0, 1 or 2, got {self.finger}")
         if self.direction not in (1, -1):
             raise ValueError("direction must be +1 or -1")
-        if not (0 < self.travel_rad < 20 * 3.1416):
-            raise ValueError(f"travel_rad {self.travel_rad} out of range (0, 20 turns)")
+        if not (0 < self.travel_rad < ticks_to_rad(10 * TICKS_PER_TURN)):
+            raise ValueError(f"travel_rad {self.travel_rad} out of range (0, 10 turns)")
         if not (0 < self.current_limit_a <= 6.0):
             raise ValueError(f"current_limit_a {self.current_limit_a} out of range (0, 6] A")
         if not (0 < self.pulley_radius_m < 0.1):
@@ -222,7 +228,7 @@ class TendonDrive:
         for t in self.config.tendons:
             s = raw[t.servo_id]
             ticks = (s.position - t.open_position) * t.direction
-            motor = ticks * (2 * 3.141592653589793 / 4096)
+            motor = ticks_to_rad(ticks)
             out[t.finger] = TendonState(
                 finger=t.finger,
                 travel_m=motor * t.pulley_radius_m,
@@ -257,7 +263,7 @@ class TendonDrive:
             motor = min(max(travel / t.pulley_radius_m, 0.0), t.travel_rad)
             table = self.bus.table(t.servo_id)
             currents[t.servo_id] = table[Register.GOAL_CURRENT].from_si(amps) * t.direction
-            ticks = round(motor * 4096 / (2 * 3.141592653589793))
+            ticks = rad_to_ticks(motor)
             positions[t.servo_id] = t.open_position + ticks * t.direction
             self._last_goal[finger] = (motor, amps)
         self.bus.sync_write_goal_currents(currents)

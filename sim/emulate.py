@@ -10,13 +10,12 @@ is written once both answer; the process runs until SIGTERM.
 from __future__ import annotations
 
 import contextlib
-import math
 import signal
 import threading
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270
+from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270, ticks_to_rad
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.spec import DEFAULT_SPEC
 from rpgrip.host.tendon_drive import DriveConfig
@@ -46,7 +45,7 @@ def gripper_bus(
     servos = []
     for servo in DEFAULT_SPEC.servos:
         tendon = drive.tendon(servo.finger)
-        open_rad = tendon.open_position * 2 * math.pi / 4096
+        open_rad = ticks_to_rad(tendon.open_position)
         stop = (stops or {}).get(servo.servo_id)
         plants[servo.servo_id] = FirstOrderPlant(
             MOTORS[servo.model],

@@ -68,6 +68,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
+from rpgrip.host.dynamixel.control_table import ticks_to_rad
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.rp_lock import RPLock
 from rpgrip.host.spec import (
@@ -83,9 +84,6 @@ from rpgrip.host.spec import (
 from rpgrip.host.tendon_drive import DriveConfig
 from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant, PlantCommand, PlantState
 from rpgrip.sim.models.urdf import link_inertials
-
-TWO_PI = 2.0 * math.pi
-TICKS_PER_TURN = 4096
 
 
 # --- joint 2's cam ---------------------------------------------------------------
@@ -274,7 +272,7 @@ class GripperPhysics:
         self._direction: list[int] = []
         for m in range(N_FINGERS):
             tendon = self.drive.tendon(m)
-            open_rad = tendon.open_position * TWO_PI / TICKS_PER_TURN
+            open_rad = ticks_to_rad(tendon.open_position)
             self._open_rad.append(open_rad)
             self._direction.append(tendon.direction)
             self._plants.append(FirstOrderPlant(MOTORS[tendon.model], position=open_rad))

@@ -6,6 +6,7 @@ from rpgrip.host.dynamixel import DynamixelBus, Register
 from rpgrip.host.dynamixel.bus import DynamixelBus, LatencyWarning, ServoState
 from rpgrip.host.dynamixel.control_table import (
     MODELS,
+    TICKS_PER_TURN,
     XM430_W350,
     XM540_W270,
     Access,
@@ -13,7 +14,9 @@ from rpgrip.host.dynamixel.control_table import (
     ControlTable,
     Register,
     RegisterSpec,
+    rad_to_ticks,
     table_for_model,
+    ticks_to_rad,
 )
 from rpgrip.host.dynamixel.protocol import (
     BROADCAST_ID,
@@ -27,6 +30,7 @@ from rpgrip.host.dynamixel.protocol import (
 __all__ = [
     "BROADCAST_ID",
     "MODELS",
+    "TICKS_PER_TURN",
     "XM430_W350",
     "XM540_W270",
     "Access",
@@ -42,5 +46,7 @@ __all__ = [
     "ServoState",
     "StatusError",
     "decode_hardware_error",
+    "rad_to_ticks",
     "table_for_model",
+    "ticks_to_rad",
 ]

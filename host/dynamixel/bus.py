@@ -102,7 +102,7 @@ class ServoState:
     """Present current, velocity and position of one servo, from one status packet."""
 
     id: int
-    position: int  # raw pulses, 4096 per turn, multi-turn
+    position: int  # raw pulses (control_table.TICKS_PER_TURN a turn), multi-turn
     velocity: int  # raw, 0.229 rev/min units, signed
     current: int  # raw, 2.69 mA units (XM), signed
     timestamp: float  # time.monotonic() when the status packet was parsed

@@ -277,7 +277,20 @@ class ControlTable:
 # --- the X-series table -------------------------------------------------------
 
 _TWO_PI = 2.0 * math.pi
-_PULSE_RAD = _TWO_PI / 4096.0  # 4096 pulses per revolution
+TICKS_PER_TURN = 4096  # position pulses per output revolution (X series)
+RAD_PER_TICK = _TWO_PI / TICKS_PER_TURN
+
+
+def ticks_to_rad(ticks: float) -> float:
+    """A position in pulses (ticks) as radians of the output shaft."""
+    return ticks * RAD_PER_TICK
+
+
+def rad_to_ticks(rad: float) -> int:
+    """Radians of the output shaft as the nearest whole number of pulses."""
+    return round(rad / RAD_PER_TICK)
+
+
 _RPM_UNIT = 0.229  # rev/min per unit
 _RPM_RAD_S = _RPM_UNIT * _TWO_PI / 60.0
 _ACCEL_UNIT = 214.577  # rev/min^2 per unit (Profile Acceleration)
@@ -312,7 +325,7 @@ def _spec(
 
 
 _Units = dict[str, Any]
-_position: _Units = {"unit": "pulse", "scale": 1.0, "si_unit": "rad", "si_scale": _PULSE_RAD}
+_position: _Units = {"unit": "pulse", "scale": 1.0, "si_unit": "rad", "si_scale": RAD_PER_TICK}
 _velocity: _Units = {"unit": "rev/min", "scale": _RPM_UNIT, "si_unit": "rad/s",
                      "si_scale": _RPM_RAD_S}  # fmt: skip
 _current: _Units = {"unit": "mA", "scale": _CURRENT_MA, "si_unit": "A",
@@ -433,6 +446,8 @@ def table_for_model(model_number: int) -> ControlTable:
 
 __all__ = [
     "MODELS",
+    "RAD_PER_TICK",
+    "TICKS_PER_TURN",
     "XM430_W350",
     "XM540_W270",
     "Access",
@@ -441,5 +456,7 @@ __all__ = [
     "Limit",
     "Register",
     "RegisterSpec",
+    "rad_to_ticks",
     "table_for_model",
+    "ticks_to_rad",
 ]

@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 from types import TracebackType
 
 from rpgrip.host.dynamixel.control_table import (
+    TICKS_PER_TURN,
     XM430_W350,
     XM540_W270,
     Area,
@@ -95,7 +96,6 @@ from rpgrip.sim.devices.pty_port import PtyPort
 
 _log = logging.getLogger(__name__)
 _CLEAR_MULTI_TURN = bytes((0x01, 0x44, 0x58, 0x4C, 0x22))
-_PULSES_PER_TURN = 4096
 
 
 @dataclass
@@ -376,7 +376,7 @@ class EmulatedServo:
         """Present Position back into 0..4095, keeping the shaft where it is."""
         self.refresh(now)
         present = self.get(Register.PRESENT_POSITION)
-        self._turn_offset += (present // _PULSES_PER_TURN) * _PULSES_PER_TURN
+        self._turn_offset += (present // TICKS_PER_TURN) * TICKS_PER_TURN
         self.refresh(now)
         # Hold the shaft: the goal follows the folded count.
         self._put(Register.GOAL_POSITION, self.get(Register.PRESENT_POSITION))
