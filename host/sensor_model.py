@@ -31,11 +31,11 @@ from rpgrip.host.spec import (
     SENSOR_JOINTS,
     GripperSpec,
     flexion_index,
+    millivolts_from_counts,
 )
 
 FILE_KIND = "rpgrip.sensor_model"
 FILE_VERSION = 1
-VREF_MV = 5000.0  # the sensor board's ADC reference (AVcc)
 
 # For each unsensed joint: (index in h_c, finger, index of sensed j1, sensed j2).
 UNSENSED: tuple[tuple[int, int, int, int], ...] = tuple(
@@ -99,7 +99,7 @@ class SensorModel:
         """The model the drawings predict: sensor datasheet gain, and the tendon
         length beyond joints 1, 2 shared by joints 3, 4 as their springs allow
         (torque balance r_j T = k_j h_j). The start point of calibration."""
-        rad_per_count = (VREF_MV / 1024.0) / spec.sensor_mv_per_rad
+        rad_per_count = millivolts_from_counts(1) / spec.sensor_mv_per_rad
         gain = np.full(N_SENSORS, rad_per_count)
         offset = -np.asarray(spec.sensor_zero_mv, dtype=float) / spec.sensor_mv_per_rad
         r, k = np.array(spec.joint_pulley_radii), np.array(spec.spring_stiffness)

@@ -45,6 +45,24 @@ N_RP = 2
 N_JOINTS = N_RP + N_FINGERS * N_FLEXION  # 14 = D^h in the paper
 N_SENSORS = 8
 
+# The sensor board's ADC: the ATmega328P's 10-bit converter referenced to AVcc,
+# which is also the joint sensors' supply (their rails). The datasheet's
+# conversion is code = floor(Vin * 1024 / Vref), 0..1023. The firmware keeps its
+# own copies (tests/test_device_constants.py holds them to these).
+ADC_REF_MV = 5000.0  # AVcc, mV
+ADC_STEPS = 1024  # 2**10 codes
+ADC_MAX_COUNT = ADC_STEPS - 1
+
+
+def counts_from_millivolts(millivolts: float) -> int:
+    """The ADC's code for a pin voltage: floor(mV * 1024 / Vref), clipped to 0..1023."""
+    return max(0, min(ADC_MAX_COUNT, int(millivolts * ADC_STEPS / ADC_REF_MV)))
+
+
+def millivolts_from_counts(counts: float) -> float:
+    """The pin voltage at the bottom of a code's step: counts * Vref / 1024 (mV)."""
+    return counts * (ADC_REF_MV / ADC_STEPS)
+
 
 class Finger(IntEnum):
     THUMB = 0

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rpgrip.host.spec import DEFAULT_SPEC, N_SENSORS, SENSOR_JOINTS, GripperSpec
+from rpgrip.host.spec import ADC_REF_MV, DEFAULT_SPEC, N_SENSORS, SENSOR_JOINTS, GripperSpec
 from rpgrip.sim.gripper_physics import GripperPhysics
 
-VREF_MV = 5000.0  # the board's supply / ADC reference: the sensors' rails
 NOISE_BLOCK_STEPS = 1024  # physics steps of sensor noise drawn at once
 
 
@@ -110,7 +109,7 @@ class JointSensors:
     def ideal_mv(self, h_c: np.ndarray) -> np.ndarray:
         """This sensor set's voltages for joint angles `h_c` (14,), without noise."""
         sensed = np.asarray(h_c, dtype=float)[self._joints]
-        out: np.ndarray = np.clip(self.zero + self.gain * sensed, 0.0, VREF_MV)
+        out: np.ndarray = np.clip(self.zero + self.gain * sensed, 0.0, ADC_REF_MV)
         return out
 
     def voltages(self, h_c: np.ndarray) -> np.ndarray:
@@ -124,11 +123,11 @@ class JointSensors:
             else:
                 with self._lock:
                     mv = mv + self.errors.noise_mv * self._noise.standard_normal(N_SENSORS)
-        out: np.ndarray = np.clip(mv, 0.0, VREF_MV)
+        out: np.ndarray = np.clip(mv, 0.0, ADC_REF_MV)
         return out
 
     def __call__(self, t: float) -> list[float]:
         return [float(v) for v in self.voltages(self.angles())]
 
 
-__all__ = ["VREF_MV", "JointSensors", "SensorErrors"]
+__all__ = ["JointSensors", "SensorErrors"]

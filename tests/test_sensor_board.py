@@ -9,10 +9,11 @@ import pytest
 
 from rpgrip.host.errors import CommandRejected, CommTimeout, DeviceNotConnected, VersionMismatch
 from rpgrip.host.sensor_board import SensorBoard, SensorConfig
-from rpgrip.sim.devices.sensor_board import SensorBoardEmulator, SensorFaults, adc_counts
+from rpgrip.host.spec import counts_from_millivolts
+from rpgrip.sim.devices.sensor_board import SensorBoardEmulator, SensorFaults
 
 LEVELS = [300.0, 900.0, 1500.0, 2100.0, 2700.0, 3300.0, 3900.0, 4500.0]
-EXPECTED = [adc_counts(v) for v in LEVELS]
+EXPECTED = [counts_from_millivolts(v) for v in LEVELS]
 
 
 @pytest.fixture

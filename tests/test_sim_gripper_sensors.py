@@ -11,11 +11,18 @@ import pytest
 
 from rpgrip.host.sensor_board import SensorBoard, SensorConfig
 from rpgrip.host.sensor_model import SensorModel
-from rpgrip.host.spec import DEFAULT_SPEC, N_SENSORS, SENSOR_JOINTS, flexion_index
-from rpgrip.sim.devices.sensor_board import SensorBoardEmulator, adc_counts
+from rpgrip.host.spec import (
+    ADC_REF_MV,
+    DEFAULT_SPEC,
+    N_SENSORS,
+    SENSOR_JOINTS,
+    counts_from_millivolts,
+    flexion_index,
+)
+from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.gripper_physics import GripperPhysics
 from rpgrip.sim.models import write_gripper_urdf
-from rpgrip.sim.sensors import NOISE_BLOCK_STEPS, VREF_MV, JointSensors, SensorErrors
+from rpgrip.sim.sensors import NOISE_BLOCK_STEPS, JointSensors, SensorErrors
 
 SPEC = DEFAULT_SPEC
 DEG = np.pi / 180
@@ -61,14 +68,14 @@ def test_output_saturates_at_the_rails():
     h[flexion_index(0, 2)] = -30 * DEG  # joint 2's own range: still inside the rails
     mv = JointSensors(lambda: h, errors=SensorErrors.off())(0.0)
     assert mv[SENSOR_JOINTS.index(flexion_index(0, 1))] == 0.0
-    assert 0.0 < mv[SENSOR_JOINTS.index(flexion_index(0, 2))] < VREF_MV
-    assert all(0.0 <= v <= VREF_MV for v in mv)
+    assert 0.0 < mv[SENSOR_JOINTS.index(flexion_index(0, 2))] < ADC_REF_MV
+    assert all(0.0 <= v <= ADC_REF_MV for v in mv)
 
 
 def test_the_board_emulator_reads_the_sensors():
     h = pose()
     sensors = JointSensors(lambda: h, errors=SensorErrors.off())
-    expected = [adc_counts(v) for v in nominal_mv(h)]
+    expected = [counts_from_millivolts(v) for v in nominal_mv(h)]
     with SensorBoardEmulator(source=sensors) as emu, SensorBoard(emu.port) as board:
         board.configure(SensorConfig(rate_hz=200, cutoff_hz=0.0))
         board.start()
@@ -100,7 +107,7 @@ def test_the_linear_model_of_unsensed_joints_has_a_real_error(tmp_path):
             p.stepSimulation(physicsClientId=client)
             physics.step(1e-3)
             if i % 10 == 0:
-                counts = np.array([adc_counts(v) for v in sensors(0.0)], dtype=float)
+                counts = np.array([counts_from_millivolts(v) for v in sensors(0.0)], dtype=float)
                 motor = np.array(physics.snapshot.winding)
                 truth.append(physics.true_joint_angles())
                 estimate.append(model.estimate(counts, motor))
@@ -147,5 +154,5 @@ def test_noise_drawn_in_blocks_is_the_one_draw_a_step_stream():
     for _ in range(2 * NOISE_BLOCK_STEPS + 7):
         sensors.next_reading()
         want = np.clip(sensors.ideal_mv(h) + errors.noise_mv * reference.standard_normal(8),
-                       0.0, VREF_MV)  # fmt: skip
+                       0.0, ADC_REF_MV)  # fmt: skip
         assert np.array_equal(sensors.voltages(h), want)

@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from rpgrip.host.spec import counts_from_millivolts
 from rpgrip.protocol import (
     CHANNELS,
     PROTOCOL_VERSION,
@@ -50,7 +51,6 @@ from rpgrip.protocol import (
 from rpgrip.sim.devices.line_noise import garble
 from rpgrip.sim.devices.pty_port import PtyPort
 
-VREF_MV = 5000.0
 FIRMWARE_VERSION = (0, 1, 0)
 DEFAULT_CONFIG = Config(rate_hz=100, cutoff_dhz=100, channel_mask=0xFF)
 IDLE_WAIT_S = 0.01  # s, the longest the board sleeps (stop and reset requests wait this long)
@@ -59,11 +59,6 @@ HOST_CLOSED_POLL_S = 0.002  # s, its poll while the host's side of the port is c
 # Pin voltages in millivolts at a time in seconds: the plant seam the
 # pybullet simulator fills with joint angles turned into sensor voltages.
 VoltageSource = Callable[[float], Sequence[float]]
-
-
-def adc_counts(millivolts: float) -> int:
-    """ATmega328P 10-bit conversion against AVcc: floor(V * 1024 / Vref), clipped."""
-    return max(0, min(1023, int(millivolts * 1024.0 / VREF_MV)))
 
 
 @dataclass
@@ -283,7 +278,7 @@ class SensorBoardEmulator:
                         tick += missed
                     t_board = (tick0 - boot_time) + tick * period
                     mv = self._read_pins(now)
-                    raw = [adc_counts(x) for x in mv]
+                    raw = [counts_from_millivolts(x) for x in mv]
                     filtered = lowpass(raw)
                     mask = config.channel_mask
                     counts = tuple(c if mask >> i & 1 else 0 for i, c in enumerate(filtered))
@@ -341,4 +336,4 @@ class SensorBoardEmulator:
         self._pty.write(garble(data, faults.drop_bytes, faults.corrupt_bytes, faults.rng))
 
 
-__all__ = ["MsgType", "SensorBoardEmulator", "SensorFaults", "VoltageSource", "adc_counts"]
+__all__ = ["MsgType", "SensorBoardEmulator", "SensorFaults", "VoltageSource"]
