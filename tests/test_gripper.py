@@ -63,6 +63,19 @@ def test_free_finger_reaches_goal_and_leaves_its_rp_joint_unlocked(rig):
         pass
 
 
+@pytest.mark.parametrize("rig", [{1: None, 2: None, 3: None}], indirect=True)
+def test_default_waits_cover_a_full_free_travel(rig):
+    """Nothing in the way: every servo winds its whole travel (the thumb's XM540
+    about 3 s at no load) and unwinds it at open()'s lower current, within the
+    waits the commands derive (`motion_timeout`), with no timeout given."""
+    gripper, _, _, _ = rig
+    assert gripper.close(effort=0.6) == dict.fromkeys(range(3), "reached")
+    travel = {t.finger: t.travel_rad for t in gripper.drive.config.tendons}
+    for finger, s in gripper.tendons().items():
+        assert s.motor_rad == pytest.approx(travel[finger], abs=0.01)
+    assert gripper.open() == dict.fromkeys(range(3), "reached")
+
+
 def test_goals_and_currents_are_clamped(rig):
     gripper, bus, _, _ = rig
     cfg = gripper.drive.config.tendon(1)

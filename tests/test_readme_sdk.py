@@ -18,14 +18,14 @@ from rpgrip.host.gripper import Gripper
 from rpgrip.host.sensor_model import SensorModel
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+SDK_EXAMPLE = re.compile(r"^<!-- sdk-example\b[^>]*-->\n```python\n(.*?)^```$", re.S | re.M)
 
 
 def sdk_example() -> str:
-    text = README.read_text()
-    section = text[text.index("## Using the SDK") :]
-    match = re.search(r"```python\n(.*?)```", section, re.S)
-    assert match, "no python block in the README's 'Using the SDK' section"
-    return match.group(1)
+    """The fenced python block right after the README's `<!-- sdk-example -->` line."""
+    blocks = SDK_EXAMPLE.findall(README.read_text())
+    assert len(blocks) == 1, f"want one python block after a sdk-example marker: {len(blocks)}"
+    return str(blocks[0])
 
 
 def test_the_example_reads_the_endpoints_file():
