@@ -1,13 +1,13 @@
 """Kinematics of the arm with the gripper: Pinocchio, from the URDF the simulator loads.
 
-    model = ArmModel()                      # build/models/iiwa_rpgrip.urdf, base at ARM_BASE_POSE
+    model = ArmModel()                      # build/models/iiwa_rpgrip.urdf, on the cell's base
     poses = model.link_poses(q, h_c)        # every link frame, world frame, 4x4 copies
     J = model.jacobian(GRASP_FRAME, q, h_c) # 6 x 7 (linear; angular), world-aligned
     q = model.ik(target, seed=q0)           # IKFailed with the residual if no solution
 
 Arrays: `q` are the 7 arm joints (`ARM_JOINT_NAMES`), `h_c` the gripper's 14
 joints in `URDF_JOINT_NAMES` order (the spec's h_c; default all zero). Poses
-are 4x4 homogeneous matrices worldMframe; the world is the cell's (sim.scenes):
+are 4x4 homogeneous matrices worldMframe; the world is the cell's (`rpgrip.host.cell`):
 the model's universe is moved to the arm base pose, so no caller adds it.
 """
 
@@ -52,13 +52,13 @@ class ArmModel:
 
     def __init__(self, urdf: str | Path | None = None, base: ArrayLike | None = None) -> None:
         if urdf is None:
-            from rpgrip.sim.models import write_arm_gripper_urdf
+            from rpgrip.host.urdf import write_arm_gripper_urdf
 
             urdf = write_arm_gripper_urdf()
         if base is None:
-            from rpgrip.sim.scenes import ARM_BASE_POSE
+            from rpgrip.host.cell import default_cell
 
-            base = ARM_BASE_POSE.matrix
+            base = default_cell().arm.base_pose.matrix
         self.urdf = Path(urdf)
         self.base = np.asarray(base, dtype=float).copy()
         model = pin.buildModelFromUrdf(str(self.urdf))

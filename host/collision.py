@@ -5,7 +5,7 @@
     checker.collisions(q)        # [("lbr_iiwa_link_5", "cage_post_0"), ...] to say why
 
 Robot meshes are replaced by their convex hulls (as pybullet collides STL meshes);
-the obstacles are coal primitives built from `sim.scenes` obstacle data, so the
+the obstacles are coal primitives built from the cell's obstacle data (`rpgrip.host.cell`), so the
 planner and the simulator see the same cell. Pairs never checked (`disabled_pairs`):
 
 - links on the same joint or on adjacent joints (parent and child);
@@ -27,8 +27,8 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.arm_model import ARM_JOINT_NAMES, ArmModel
+from rpgrip.host.cell import Obstacle
 from rpgrip.host.threads import worker_threads
-from rpgrip.sim.scenes import Obstacle
 
 
 def _obstacle_geometry(ob: Obstacle) -> coal.CollisionGeometry:

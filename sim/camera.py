@@ -42,6 +42,7 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.cell import CameraIntrinsics, look_at
 from rpgrip.host.errors import RpgripError
 from rpgrip.sim.scenes import CAMERA_EYE, CAMERA_TARGET, Pose, Vec3
 
@@ -59,6 +60,12 @@ class Intrinsics:
     fov_deg: float = 45.0  # vertical field of view (Kinect-like: 58 x 45 at 4:3)
     near: float = 0.1  # m, clipping planes of the depth range
     far: float = 2.0
+
+    @classmethod
+    def of(cls, cell_intrinsics: CameraIntrinsics) -> Intrinsics:
+        """The simulated camera with a cell file's intrinsics."""
+        i = cell_intrinsics
+        return cls(i.width, i.height, i.fov_deg, i.near, i.far)
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.height < 1:
@@ -133,24 +140,6 @@ class DepthFrame:
     segmentation: np.ndarray  # (H, W) int32
     rgb: np.ndarray | None  # (H, W, 3) uint8 when asked for
     seconds: float  # how long the render took
-
-
-def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0, 0, 1)) -> Pose:
-    """world_M_camera (OpenCV axes) for a camera at `eye` looking at `target`."""
-    e, t, u = (np.asarray(v, dtype=float) for v in (eye, target, up))
-    z = t - e
-    if np.linalg.norm(z) < 1e-9:
-        raise CameraError("eye and target coincide")
-    z /= np.linalg.norm(z)
-    x = np.cross(z, u)
-    if np.linalg.norm(x) < 1e-9:
-        raise CameraError("the view direction is parallel to `up`: give another up vector")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    m = np.eye(4)
-    m[:3, :3] = np.column_stack([x, y, z])
-    m[:3, 3] = e
-    return Pose.from_matrix(m)
 
 
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -234,7 +223,11 @@ class DepthCamera:
         target: Vec3 = CAMERA_TARGET,
         **kw: Any,
     ) -> DepthCamera:
-        return DepthCamera(client, look_at(eye, target), **kw)
+        try:
+            pose = look_at(eye, target)
+        except ValueError as exc:
+            raise CameraError(str(exc)) from None
+        return DepthCamera(client, pose, **kw)
 
     def _render(self, pose: Pose, intr: Intrinsics) -> tuple[Any, ...]:
         return tuple(

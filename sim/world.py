@@ -30,12 +30,12 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.cell import Cell, CellError, default_cell
 from rpgrip.host.errors import RpgripError
 from rpgrip.sim.camera import (
     CameraNoise,
     DepthCamera,
     Intrinsics,
-    look_at,
     render_rgb,
     save_png,
 )
@@ -48,15 +48,9 @@ from rpgrip.sim.objects import (
     object_set,
 )
 from rpgrip.sim.scenes import (
-    ARM_BASE_POSE,
-    CAMERA_EYE,
     CAMERA_TARGET,
     COLOURS,
-    ELEMENTS,
     SNAPSHOT_EYE,
-    TABLE_TOP_Z,
-    WORKSPACE_CENTRE,
-    WORKSPACE_HALF_SIZE,
     Obstacle,
     Pose,
     Vec3,
@@ -82,8 +76,10 @@ class PlacementFailed(WorldError):
     """No stable pose in the region was found in the tries allowed."""
 
 
-def workspace_region(margin: float = 0.0) -> Region:
-    (cx, cy), (hx, hy) = WORKSPACE_CENTRE, WORKSPACE_HALF_SIZE
+def workspace_region(margin: float = 0.0, cell: Cell | None = None) -> Region:
+    """Where objects are placed: the cell's placement region grown by `margin`."""
+    ws = (cell or default_cell()).workspace
+    (cx, cy), (hx, hy) = ws.centre, ws.half_size
     return ((cx - hx - margin, cx + hx + margin), (cy - hy - margin, cy + hy + margin))
 
 
@@ -99,7 +95,9 @@ class World:
         timestep: float = 1.0 / 240.0,
         vhacd: VhacdParams | None = None,
         cache_dir: Path | None = None,
+        cell: Cell | None = None,
     ) -> None:
+        self.cell = cell or default_cell()
         self._owns_client = client is None
         if client is None:
             client = pb.connect(pb.GUI if gui else pb.DIRECT)
@@ -133,17 +131,18 @@ class World:
         intrinsics: Intrinsics | None = None,
         vhacd: VhacdParams | None = None,
         cache_dir: Path | None = None,
+        cell: Cell | None = None,
     ) -> World:
         """Build the named scene (`rpgrip.sim.scenes.SCENES`). Objects: `objects` if
         given, else the scene's count drawn from its object set with `seed`."""
         scene = get_scene(name)
-        world = cls(client, gui=gui, vhacd=vhacd, cache_dir=cache_dir)
+        world = cls(client, gui=gui, vhacd=vhacd, cache_dir=cache_dir, cell=cell)
         try:
             world.scene_name = scene.name
             for element in scene.elements:
                 world.add_element(element)
             rng = np.random.default_rng(seed)
-            region = workspace_region(scene.region_margin)
+            region = workspace_region(scene.region_margin, world.cell)
             if objects is not None:
                 for spec in objects:
                     world.place_object(spec, rng, placement=scene.placement, region=region)
@@ -218,11 +217,14 @@ class World:
         return int(body)
 
     def add_element(self, element: str) -> list[int]:
-        """A named part of the cell: 'table', 'fixture', 'cage', 'camera_stand'."""
-        if element not in ELEMENTS:
-            raise WorldError(f"no element {element!r}; the elements are {', '.join(ELEMENTS)}")
+        """A named part of the cell: 'table', 'fixture', or an obstacle group of the
+        cell file ('cage', 'camera_stand' in the default cell)."""
+        try:
+            obstacles = self.cell.element(element)
+        except CellError as exc:
+            raise WorldError(str(exc)) from None
         colour = COLOURS.get(element)
-        return [self.add_obstacle(o, colour) for o in ELEMENTS[element]()]
+        return [self.add_obstacle(o, colour) for o in obstacles]
 
     def add_object(
         self,
@@ -266,7 +268,7 @@ class World:
         if placement not in ("drop", "upright"):
             raise WorldError(f"placement {placement!r}: use 'drop' or 'upright'")
         rng = np.random.default_rng(rng)
-        region = region or workspace_region()
+        region = region or workspace_region(cell=self.cell)
         (x0, x1), (y0, y1) = region
         keep_in = ((x0 - 0.08, x1 + 0.08), (y0 - 0.08, y1 + 0.08))  # rolled, not lost
         others = list(self._objects.values())
@@ -291,7 +293,7 @@ class World:
                     f"{spec.label}: no room left in the region for it; widen the region"
                 )
             lift = 0.003 if placement == "upright" else 0.005
-            at = np.array([xy[0], xy[1], TABLE_TOP_Z - corners[:, 2].min() + lift])
+            at = np.array([xy[0], xy[1], self.cell.table_top_z - corners[:, 2].min() + lift])
             origin = at - rot.apply(centre)
             self.set_pose(obj.name, Pose((origin[0], origin[1], origin[2]), _q(rot.as_quat())))
             settled = self.settle(max_seconds=6.0)
@@ -328,13 +330,15 @@ class World:
     def add_robot(
         self,
         urdf_path: str | Path,
-        base_pose: Pose = ARM_BASE_POSE,
+        base_pose: Pose | None = None,
         *,
         name: str = "robot",
         fixed_base: bool = True,
         flags: int = pb.URDF_USE_INERTIA_FROM_FILE,
     ) -> int:
-        """Load a URDF (the arm with the gripper: its owner's file) at `base_pose`."""
+        """Load a URDF (the arm with the gripper: its owner's file) at `base_pose`
+        (default: the cell's arm base)."""
+        base_pose = base_pose if base_pose is not None else self.cell.arm.base_pose
         path = Path(urdf_path)
         if not path.is_file():
             raise WorldError(f"{path}: no such URDF")
@@ -365,8 +369,8 @@ class World:
         """The depth camera (default: on the camera stand, looking at the workspace)."""
         self.camera = DepthCamera(
             self.client,
-            pose if pose is not None else look_at(CAMERA_EYE, CAMERA_TARGET),
-            intrinsics=intrinsics,
+            pose if pose is not None else self.cell.camera.pose,
+            intrinsics=intrinsics or Intrinsics.of(self.cell.camera.intrinsics),
             noise=noise,
             seed=seed,
         )

@@ -12,14 +12,13 @@ import pybullet as p
 import pytest
 
 from rpgrip.host.spec import DEFAULT_SPEC, SERVO_MODELS, finger_link_name, flexion_index
+from rpgrip.host.urdf import link_inertials, write_gripper_urdf
 from rpgrip.sim.gripper_physics import (
     GripperPhysics,
     four_bar_torque,
     joint2_moment_arm,
     joint2_tendon_length,
 )
-from rpgrip.sim.models import write_gripper_urdf
-from rpgrip.sim.models.urdf import link_inertials
 
 DT = 1e-3
 SPEC = DEFAULT_SPEC

@@ -19,9 +19,9 @@ from rpgrip.host.spec import (
     counts_from_millivolts,
     flexion_index,
 )
+from rpgrip.host.urdf import write_gripper_urdf
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.gripper_physics import GripperPhysics
-from rpgrip.sim.models import write_gripper_urdf
 from rpgrip.sim.sensors import NOISE_BLOCK_STEPS, JointSensors, SensorErrors
 
 SPEC = DEFAULT_SPEC

@@ -22,8 +22,7 @@ from rpgrip.host.spec import (
     flexion_index,
     rp_index,
 )
-from rpgrip.sim.models import write_arm_gripper_urdf, write_gripper_urdf
-from rpgrip.sim.models.urdf import link_inertials
+from rpgrip.host.urdf import link_inertials, write_arm_gripper_urdf, write_gripper_urdf
 
 SPEC = DEFAULT_SPEC
 
