@@ -47,6 +47,13 @@ def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
     return _write_atomic(path, "w", write)
 
 
+def print_and_write_json(path: str | Path | None, result: dict[str, Any]) -> None:
+    """Print a command's JSON result and, if asked, write it atomically to `path`."""
+    print(json.dumps(result, indent=2, sort_keys=True))
+    if path:
+        write_json_atomic(path, result)
+
+
 def read_json(path: str | Path, kind: str, version: int) -> dict[str, Any]:
     """Read a JSON file written for `kind` at `version`, or raise FileFormatError."""
     p = Path(path)

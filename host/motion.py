@@ -30,11 +30,11 @@ from numpy.typing import ArrayLike, NDArray
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from rpgrip.host.arm_driver import ArmDriver, ExecutionReport, JointTrajectory
-from rpgrip.host.arm_model import N_ARM, ArmModel, IKFailed
+from rpgrip.host.arm_model import ARM_JOINT_NAMES, N_ARM, ArmModel, IKFailed
+from rpgrip.host.cell import Obstacle
 from rpgrip.host.collision import CollisionChecker
 from rpgrip.host.errors import RpgripError
 from rpgrip.host.spec import GRASP_FRAME
-from rpgrip.sim.scenes import Obstacle
 
 FloatArray = NDArray[np.float64]
 
@@ -197,7 +197,7 @@ class Sweep:
         model = arm.model
         self.arm = arm
         self.h_c = checker.h_c
-        self.joint_ids = [model.getJointId(f"lbr_iiwa_joint_{i}") for i in range(1, 8)]
+        self.joint_ids = [model.getJointId(name) for name in ARM_JOINT_NAMES]
         last = max(self.joint_ids)
         data = model.createData()
         pin.forwardKinematics(model, data, arm.configuration(np.zeros(N_ARM), checker.h_c))

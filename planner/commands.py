@@ -1,6 +1,7 @@
-"""The planner's `rpgrip` subcommands: learn, plan, bench planner.
+"""The planner's `rpgrip` subcommands: learn, plan, grasp, teach (the
+`rpgrip.commands` entry point `planner`).
 
-Registered on host/cli.py's parser by `add_commands`; each imports its machinery
+Added to `rpgrip` by `add_commands`; each imports its machinery
 when run, so `rpgrip --help` stays instant. Bad input raises the planner's typed
 errors, which `rpgrip` prints as one line and exits 2.
 """
@@ -8,7 +9,6 @@ errors, which `rpgrip` prints as one line and exits 2.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 
@@ -66,9 +66,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
     camera = args.camera
     if camera is None:
-        from rpgrip.sim.scenes import CAMERA_EYE
+        from rpgrip.host.cell import default_cell
 
-        camera = list(CAMERA_EYE)
+        camera = list(default_cell().camera.eye)
     model = GraspModel.load(args.model)
     cloud = load_cloud(args.cloud)
     rep = OptimisationReport()
@@ -104,15 +104,50 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench_planner(args: argparse.Namespace) -> int:
-    from rpgrip.planner.bench import bench_planner
+def _cmd_grasp(args: argparse.Namespace) -> int:
+    import numpy as np
 
-    result = bench_planner(queries=args.queries, seed=args.seed, source=args.source)
-    print(json.dumps(result, indent=2, sort_keys=True))
-    if args.json:
-        from rpgrip.host.files import write_json_atomic
+    from rpgrip.host.files import print_and_write_json
+    from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.host.workcell import WorkCell
+    from rpgrip.planner.grasp_sequence import grasp_object
+    from rpgrip.planner.model import GraspModel
 
-        write_json_atomic(args.json, result)
+    model = GraspModel.load(args.model)
+    sensor = SensorModel.load(args.sensor_model) if args.sensor_model else None
+    with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
+        if cell.camera is None:
+            print("rpgrip grasp: the endpoints name no camera (camera_kind)")
+            return 2
+        attempt = grasp_object(cell.arm, cell.gripper, cell.camera, model, cell=cell.cell,
+                               rng=np.random.default_rng(args.seed), top_k=args.top)  # fmt: skip
+    result = attempt.to_dict()
+    print_and_write_json(args.json, result)
+    what = f"{attempt.grasp_name} (rank {attempt.rank})" if attempt.rank is not None else "-"
+    print(f"grasp {what}: " + ("lifted" if attempt.lifted else f"{attempt.reason}: "
+          f"{attempt.message}"))  # fmt: skip
+    return 0 if attempt.lifted else 1
+
+
+def _cmd_teach(args: argparse.Namespace) -> int:
+    from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.host.workcell import WorkCell
+    from rpgrip.planner.teaching import ConsoleOperator, teach
+
+    rp = None
+    if args.rp is not None:
+        rp = (float(args.rp[0]), float(args.rp[1]))
+    sensor = SensorModel.load(args.sensor_model) if args.sensor_model else None
+    operator = ConsoleOperator(args.effort, args.travel, rp)
+    with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
+        demo, record = teach(cell.arm, cell.gripper, cell.camera, operator, cell=cell.cell,
+                             object_name=args.object)  # fmt: skip
+        out = demo.save(args.out)
+        if not args.keep_closed:
+            cell.gripper.open()
+    locked = all(record.rp_locked.values())
+    print(f"demonstration written to {out}: {record.cloud_points} cloud points, fingers "
+          f"{record.verdict}, RP latches {'locked' if locked else record.rp_locked}")  # fmt: skip
     return 0
 
 
@@ -152,14 +187,29 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     plan.add_argument("--out", required=True, help="JSON of the ranked grasps to write")
     plan.set_defaults(func=_cmd_plan)
 
-    bpl = bench_sub.add_parser("planner", help="seconds per grasp-planning query, one core")
-    bpl.add_argument("--queries", type=int, default=10)
-    bpl.add_argument("--seed", type=int, default=0)
-    bpl.add_argument(
-        "--source",
-        choices=("sim", "synthetic"),
-        default="sim",
-        help="sim depth camera or synthetic",
+    grasp = sub.add_parser(
+        "grasp", help="capture, plan, reconfigure, approach, grip and lift, on any cell"
     )
-    bpl.add_argument("--json", help="write the result here")
-    bpl.set_defaults(func=_cmd_bench_planner)
+    grasp.add_argument("--endpoints", required=True,
+                       help="endpoints JSON (rpgrip sim --endpoints, or the hardware)")  # fmt: skip
+    grasp.add_argument("--model", required=True, help="grasp model .npz (rpgrip learn)")
+    grasp.add_argument("--sensor-model", help="sensor model JSON (rpgrip calibrate)")
+    grasp.add_argument("--top", type=int, default=10, help="ranked grasps to try for reach")
+    grasp.add_argument("--seed", type=int, default=0)
+    grasp.add_argument("--json", help="write the attempt (stages, timings, reason) here")
+    grasp.set_defaults(func=_cmd_grasp)
+
+    teach = sub.add_parser("teach", help="record a demonstration on a cell: you set the RP "
+                           "joints and place the hand, rpgrip closes it and records")  # fmt: skip
+    teach.add_argument("--endpoints", required=True, help="endpoints JSON with arm and camera")
+    teach.add_argument("--out", required=True, help="demonstration .npz to write (rpgrip learn)")
+    teach.add_argument("--effort", type=float, default=0.6,
+                       help="the grip: this share of each tendon's current limit")  # fmt: skip
+    teach.add_argument("--travel", type=float, default=1.0,
+                       help="and this share of each tendon's travel")  # fmt: skip
+    teach.add_argument("--rp", type=float, nargs=2, metavar=("RP1", "RP2"),
+                       help="the RP setting (deg) to ask for")  # fmt: skip
+    teach.add_argument("--object", default="", help="the training object's name")
+    teach.add_argument("--sensor-model", help="sensor model JSON (rpgrip calibrate)")
+    teach.add_argument("--keep-closed", action="store_true", help="do not open the hand after")
+    teach.set_defaults(func=_cmd_teach)

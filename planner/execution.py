@@ -12,7 +12,7 @@ The steps of one grasp (paper section V.B):
    both at the grasp and at its pre-grasp, with the open hand at the grasp's
    RP setting;
 4. RP reconfiguration against the fixture when the current RP angles are off
-   (`rpgrip.planner.reconfigure`);
+   (`rpgrip.planner.reconfiguration_executor`);
 5. `approach_open` (OMPL + Ruckig to the pre-grasp, a straight line onto the
    grasp), then `grip` (the learned motor command; the RP joints must latch):
    together `approach_and_grip`;
@@ -32,23 +32,23 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.arm_model import IKFailed
+from rpgrip.host.cell import Obstacle, Pose, default_cell
 from rpgrip.host.errors import RpgripError
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import GRASP_FRAME, N_JOINTS, N_RP
-from rpgrip.host.tendon_drive import MotionTimeout, MotorCommand, ServoClockStalled
+from rpgrip.host.tendon_drive import MotionTimeout, ServoClockStalled
 from rpgrip.planner.errors import EmptyCloudError, PlannerError
-from rpgrip.sim.scenes import TABLE_TOP_Z, Obstacle, Pose
 
 FloatArray = NDArray[np.float64]
 
-# Arm joints leaning back, out of the depth camera's view of the workspace.
-CAPTURE_Q: tuple[float, ...] = (0.0, -0.3, 0.0, -1.9, 0.0, 1.0, 0.0)
-# Where objects can be, in the world frame (m): the workspace above the table
-# top (z = 0), clear of the fixture post and the cage.
+# The default cell's (`rpgrip.host.cell`): the arm joints leaning back, out of
+# the depth camera's view of the workspace; where objects can be, in the world
+# frame (m): the workspace above the table top, clear of the fixture and the cage.
+CAPTURE_Q: tuple[float, ...] = default_cell().arm.named("capture")
 WORKSPACE_BOX: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-    (-0.17, -0.17, 0.005),
-    (0.17, 0.17, 0.35),
+    default_cell().workspace.box
 )
 MIN_OBJECT_POINTS = 50
 SUPPORT_MARGIN = 0.08  # m around the object's footprint: as far as the fingers reach out
@@ -94,19 +94,20 @@ def support_patch(
     margin: float = SUPPORT_MARGIN,
     spacing: float = SUPPORT_SPACING,
     band: float = 0.004,
+    table_top_z: float | None = None,
 ) -> FloatArray:
     """The table top around an object: cloud points within `band` of the table
-    plane (z = 0) and `margin` of the object's footprint, thinned to one per
+    plane and `margin` of the object's footprint, thinned to one per
     `spacing` cell. The planner's collision term uses it (fingers must stay out
-    of the table); empty if the camera saw no table there."""
+    of the table; `table_top_z`: the cell's, default the default cell's); empty
+    if the camera saw no table there."""
+    z0 = default_cell().table_top_z if table_top_z is None else table_top_z
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     obj = np.asarray(object_cloud, dtype=np.float64).reshape(-1, 3)
     lo, hi = obj[:, :2].min(axis=0) - margin, obj[:, :2].max(axis=0) + margin
     ok = np.isfinite(pts).all(axis=1)
     pts = pts[ok]
-    keep = (np.abs(pts[:, 2] - TABLE_TOP_Z) <= band) & (
-        (pts[:, :2] >= lo) & (pts[:, :2] <= hi)
-    ).all(axis=1)
+    keep = (np.abs(pts[:, 2] - z0) <= band) & ((pts[:, :2] >= lo) & (pts[:, :2] <= hi)).all(axis=1)
     patch = pts[keep]
     if patch.size == 0:
         return np.zeros((0, 3))
@@ -115,7 +116,10 @@ def support_patch(
 
 
 def object_obstacle(
-    object_cloud: ArrayLike, margin: float = TARGET_MARGIN, name: str = "target"
+    object_cloud: ArrayLike,
+    margin: float = TARGET_MARGIN,
+    name: str = "target",
+    table_top_z: float | None = None,
 ) -> Obstacle:
     """The object about to be grasped as an obstacle for the arm's transits: the
     box round its cloud, grown by `margin` (its unseen back, the cloud's noise)
@@ -125,7 +129,7 @@ def object_obstacle(
     if pts.shape[0] == 0:
         raise EmptyCloudError("no finite object points to build the target obstacle from")
     lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
-    lo[2] = min(lo[2], TABLE_TOP_Z)
+    lo[2] = min(lo[2], default_cell().table_top_z if table_top_z is None else table_top_z)
     size, mid = hi - lo, (lo + hi) / 2
     return Obstacle(
         name,

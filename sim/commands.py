@@ -1,4 +1,10 @@
-"""`rpgrip demo`, `rpgrip record` and `rpgrip bench grasp`: the end-to-end experiment."""
+"""The simulator's `rpgrip` subcommands (the `rpgrip.commands` entry point `sim`).
+
+`rpgrip sim` and `rpgrip emulate` (the devices behind real ports); `rpgrip demo`,
+`rpgrip record`, `rpgrip bench grasp` (the end-to-end experiment); and the
+benchmarks that need emulated devices or the simulated world (`bench sensors`,
+`servo`, `motion`, `sim`, `loop`, `planner`, `reconfigure`).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,8 @@ import argparse
 import json
 from pathlib import Path
 from typing import Any
+
+from rpgrip.host.files import print_and_write_json as _write_json
 
 # The small set `make demo` runs: three test objects of different shapes.
 DEMO_OBJECTS = ("ycb:043_phillips_screwdriver", "ycb:011_banana", "ycb:077_rubiks_cube")
@@ -156,9 +164,159 @@ def _common(
     p.add_argument("--json", help="also write the report here")
 
 
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from rpgrip.sim.emulate import run_emulate
+
+    return run_emulate(args.endpoints, firmware=args.firmware)
+
+
+def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from rpgrip.sim.loop import bench_loop
+
+    _write_json(args.json, bench_loop(seconds=args.seconds))
+    return 0
+
+
+def _sim_options(args: argparse.Namespace) -> Any:
+    from rpgrip.sim.simulator import SimOptions
+
+    return SimOptions(
+        scene=args.scene,
+        seed=args.seed,
+        firmware=getattr(args, "firmware", False),
+        gui=getattr(args, "gui", False),
+        real_time_factor=getattr(args, "realtime_factor", 1.0),
+        errors=not args.no_errors,
+        cell=getattr(args, "cell", None),
+        objects=_objects(None, args.object) if getattr(args, "object", None) else None,
+    )
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from rpgrip.sim.simulator import Simulator, run_sim
+
+    if args.sim_command == "snapshot":
+        sim = Simulator(_sim_options(args)).build()
+        try:
+            print(f"snapshot written to {sim.snapshot(args.out)}")
+        finally:
+            sim.stop()
+        return 0
+    if not args.endpoints:
+        print("rpgrip sim: give --endpoints OUT.json (or use `rpgrip sim snapshot`)")
+        return 2
+    return run_sim(_sim_options(args), args.endpoints)
+
+
+def _cmd_bench_motion(args: argparse.Namespace) -> int:
+    from rpgrip.sim.motion_bench import bench_motion
+
+    _write_json(args.json, bench_motion(args.queries, seed=args.seed, planner=args.planner))
+    return 0
+
+
+def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    from rpgrip.sim.simulator import bench_sim
+
+    _write_json(args.json, bench_sim(seconds=args.seconds))
+    return 0
+
+
+def _cmd_bench_sensors(args: argparse.Namespace) -> int:
+    from rpgrip.sim.sensor_bench import bench_sensors
+
+    result = bench_sensors(
+        seconds=args.seconds, rate_hz=args.rate, firmware=args.firmware, port=args.port
+    )
+    _write_json(args.json, result)
+    return 0 if result["passed"] else 1
+
+
+def _cmd_bench_servo(args: argparse.Namespace) -> int:
+    from rpgrip.sim.servo_bench import bench_servo
+
+    _write_json(args.json, bench_servo(rate_hz=args.rate, seconds=args.seconds))
+    return 0
+
+
+def _cmd_bench_planner(args: argparse.Namespace) -> int:
+    from rpgrip.sim.planner_bench import bench_planner
+
+    _write_json(args.json, bench_planner(queries=args.queries, seed=args.seed, source=args.source))
+    return 0
+
+
+def _add_device_commands(sub: Any, bench_sub: Any) -> None:
+    """sim, emulate, and the benchmarks that run against emulated devices."""
+    sim = sub.add_parser("sim", help="the pybullet work cell behind the device endpoints")
+    sim.add_argument("--endpoints", help="JSON file for sensor_port, servo_port, arm_endpoint")
+    sim.add_argument("--scene", default="workcell", help="scene name (rpgrip.sim.scenes)")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--gui", action="store_true", help="open the pybullet GUI")
+    sim.add_argument("--firmware", action="store_true", help="the real firmware in simavr")
+    sim.add_argument("--realtime-factor", type=float, default=1.0, help="0: as fast as possible")
+    sim.add_argument("--no-errors", action="store_true", help="turn every modelled error off")
+    sim.add_argument("--cell", help="the work cell file (default: the one that ships)")
+    sim.add_argument("--object", action="append",
+                     help="an object-list line to place instead of the scene's draw "
+                     "(repeatable; ycb:018_plum, 'box 0.04 0.05 0.1')")  # fmt: skip
+    sim.set_defaults(func=_cmd_sim, sim_command=None)
+    simsub = sim.add_subparsers(dest="sim_command")
+    snap = simsub.add_parser("snapshot", help="render the scene to a PNG")
+    snap.add_argument("--scene", default="grasp")
+    snap.add_argument("--seed", type=int, default=0)
+    snap.add_argument("--no-errors", action="store_true")
+    snap.add_argument("--out", required=True, help="PNG to write")
+
+    emu = sub.add_parser("emulate", help="the gripper's devices on ptys, without physics")
+    emu.add_argument("--endpoints", required=True, help="JSON file to write the port paths to")
+    emu.add_argument("--firmware", action="store_true", help="the real firmware in simavr")
+    emu.set_defaults(func=_cmd_emulate)
+
+    sen = bench_sub.add_parser("sensors", help="sensor stream end to end over a pty or a board")
+    sen.add_argument("--firmware", action="store_true", help="the real firmware in simavr")
+    sen.add_argument("--port", help="a real board's port instead of a simulated one")
+    sen.add_argument("--seconds", type=float, default=10.0)
+    sen.add_argument("--rate", type=int, default=1000)
+    sen.add_argument("--json", help="write the result here")
+    sen.set_defaults(func=_cmd_bench_sensors)
+
+    bsim = bench_sub.add_parser("sim", help="physics steps/s of the cell, seconds per depth image")
+    bsim.add_argument("--seconds", type=float, default=5.0)
+    bsim.add_argument("--json", help="write the result here")
+    bsim.set_defaults(func=_cmd_bench_sim)
+
+    bmo = bench_sub.add_parser("motion", help="arm planning queries in the table + cage scene")
+    bmo.add_argument("--queries", type=int, default=50)
+    bmo.add_argument("--seed", type=int, default=0)
+    bmo.add_argument("--planner", default="RRTConnect", help="OMPL planner name")
+    bmo.add_argument("--json", help="write the result here")
+    bmo.set_defaults(func=_cmd_bench_motion)
+
+    srv = bench_sub.add_parser("servo", help="DYNAMIXEL control loop over the emulator")
+    srv.add_argument("--rate", type=float, default=1000.0, help="target loop rate in Hz")
+    srv.add_argument("--seconds", type=float, default=5.0)
+    srv.add_argument("--json", help="write the result here")
+    srv.set_defaults(func=_cmd_bench_servo)
+
+    loop = bench_sub.add_parser("loop", help="physics loop and arm server overhead (bare KUKA)")
+    loop.add_argument("--seconds", type=float, default=2.0, help="per measurement")
+    loop.add_argument("--json", help="write the result here")
+    loop.set_defaults(func=_cmd_bench_loop)
+
+    bpl = bench_sub.add_parser("planner", help="seconds per grasp-planning query, one core")
+    bpl.add_argument("--queries", type=int, default=10)
+    bpl.add_argument("--seed", type=int, default=0)
+    bpl.add_argument("--source", choices=("sim", "synthetic"), default="sim",
+                     help="sim depth camera or synthetic")  # fmt: skip
+    bpl.add_argument("--json", help="write the result here")
+    bpl.set_defaults(func=_cmd_bench_planner)
+
+
 def add_commands(sub: Any, bench_sub: Any) -> None:
     """Register demo, record, calibrate-sim and bench grasp on the `rpgrip` parsers
     (their machinery is imported when they run, so `rpgrip --help` stays light)."""
+    _add_device_commands(sub, bench_sub)
     demo = sub.add_parser("demo", help="the whole pipeline on a few objects in the simulator")
     demo.add_argument("--objects", nargs="+", default=list(DEMO_OBJECTS),
                       help="object-list lines (ycb:011_banana, 'box 0.04 0.05 0.1')")  # fmt: skip

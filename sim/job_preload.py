@@ -31,10 +31,23 @@ _import_pybullet_quietly()
 import numpy  # noqa: E402, F401
 import pinocchio  # noqa: E402, F401
 
+# Every module a job imports, lazily ones too: a job must run the code its run
+# started with, not a file edited since (a run crashed on a half-edited
+# sensor_board.py it imported late).
+import rpgrip.host.camera  # noqa: E402
 import rpgrip.host.motion  # noqa: E402
+import rpgrip.host.workcell  # noqa: E402
 import rpgrip.planner.execution  # noqa: E402
+import rpgrip.planner.grasp_sequence  # noqa: E402
 import rpgrip.planner.model  # noqa: E402
-import rpgrip.planner.reconfigure  # noqa: E402
+import rpgrip.planner.reconfiguration_executor  # noqa: E402
+import rpgrip.planner.teaching  # noqa: E402
+import rpgrip.sim.calibration_session  # noqa: E402
+import rpgrip.sim.ceiling  # noqa: E402
+import rpgrip.sim.devices.sensor_board  # noqa: E402
+import rpgrip.sim.grasp_experiment  # noqa: E402
 import rpgrip.sim.judge  # noqa: E402
+import rpgrip.sim.loop  # noqa: E402
+import rpgrip.sim.simavr_board  # noqa: E402
 import rpgrip.sim.simulator  # noqa: E402
 import rpgrip.sim.teaching  # noqa: E402, F401

@@ -77,7 +77,7 @@ def bench_reconfigure(
 
     from rpgrip.host.spec import DEG
     from rpgrip.planner.execution import CAPTURE_Q
-    from rpgrip.planner.reconfigure import ReconfigurationFailed, reconfigure
+    from rpgrip.planner.reconfiguration_executor import ReconfigurationFailed, reconfigure
     from rpgrip.sim.grasp_experiment import connect_host
     from rpgrip.sim.simulator import SimOptions, Simulator
 

@@ -19,7 +19,6 @@ from rpgrip.host.dynamixel import (
     OperatingMode,
     Register,
 )
-from rpgrip.host.dynamixel.bench import bench_servo
 from rpgrip.host.dynamixel.bus import ftdi_latency_path, lower_latency_timer
 from rpgrip.host.errors import (
     CommandRejected,
@@ -31,6 +30,7 @@ from rpgrip.host.errors import (
 from rpgrip.sim.devices.dynamixel_emulator import DynamixelEmulator
 from rpgrip.sim.devices.plant import FirstOrderPlant
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS
+from rpgrip.sim.servo_bench import bench_servo
 
 IDS = (1, 2, 3)
 # The answer latency the emulated bus asks a host to allow (its endpoints file's

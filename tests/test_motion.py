@@ -26,9 +26,9 @@ from rpgrip.host.motion import (
     dense_check,
     dense_times,
 )
-from rpgrip.host.motion_bench import random_free_configuration
 from rpgrip.host.spec import GRASP_FRAME, N_JOINTS
 from rpgrip.planner.errors import PlannerError
+from rpgrip.sim.motion_bench import random_free_configuration
 from rpgrip.sim.scenes import get_scene, scene_obstacles
 from rpgrip.sim.simulator import HOME_Q, SimOptions, Simulator
 

@@ -10,8 +10,8 @@ import pytest
 from planner_objects import CAMERA, ellipsoid_cloud
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.enclosure import (
     DEFAULT_TOLERANCE,
     EnclosureCheck,
@@ -243,11 +243,11 @@ def test_plan_on_a_table_keeps_the_demonstrated_depth() -> None:
     and support points that are not finite are refused, typed."""
     from planner_objects import pose_error
 
-    from rpgrip.planner.bench import MOTOR as BENCH_MOTOR
-    from rpgrip.planner.bench import synthetic_cloud, synthetic_hand_pose, table_support
     from rpgrip.planner.demonstration import Demonstration
     from rpgrip.planner.errors import PlannerError
     from rpgrip.planner.model import learn_model, plan_grasps
+    from rpgrip.sim.planner_bench import MOTOR as BENCH_MOTOR
+    from rpgrip.sim.planner_bench import synthetic_cloud, synthetic_hand_pose, table_support
 
     hand = HandModel.from_spec()
     cloud, cam, name = synthetic_cloud(3)  # a demonstration touching with two fingers

@@ -10,7 +10,7 @@ import pytest
 
 from rpgrip.host.spec import DEG, GRASP_FRAME, GripperSpec
 from rpgrip.planner.errors import PlannerError
-from rpgrip.planner.reconfiguration import (
+from rpgrip.planner.reconfiguration_plan import (
     FixtureGeometry,
     PlannerOptions,
     ReconfigurationTrajectory,
@@ -297,7 +297,7 @@ def test_malformed_trajectory_is_a_typed_error() -> None:
         default_trajectories()[0].interpolate(95 * DEG)
 
 
-# --- The joint paths planned once per cell (rpgrip.planner.reconfigure) ---------------
+# --- The joint paths planned once per cell (rpgrip.planner.reconfiguration_executor) ---
 
 
 def _cell_arm(fixture_shift: float = 0.0):  # type: ignore[no-untyped-def]
@@ -324,8 +324,8 @@ def _cell_arm(fixture_shift: float = 0.0):  # type: ignore[no-untyped-def]
 
 
 def _fresh_cell(trajs):  # type: ignore[no-untyped-def]
-    from rpgrip.planner.reconfiguration import hover_pose
-    from rpgrip.planner.reconfigure import CellPaths, cell_key
+    from rpgrip.planner.reconfiguration_executor import CellPaths, cell_key
+    from rpgrip.planner.reconfiguration_plan import hover_pose
 
     arm, planner = _cell_arm()
     cell = CellPaths(cell_key(arm, trajs), trajs)  # type: ignore[arg-type]
@@ -381,7 +381,7 @@ def test_a_second_plan_does_not_plan_again() -> None:
 
 
 def test_a_changed_fixture_or_cell_is_another_cache_entry() -> None:
-    from rpgrip.planner.reconfigure import ReconfigurationCache
+    from rpgrip.planner.reconfiguration_executor import ReconfigurationCache
 
     cache = ReconfigurationCache()
     arm, _ = _cell_arm()

@@ -31,7 +31,7 @@ from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import DEG, N_JOINTS, GripperSpec
-from rpgrip.planner.reconfigure import ReconfigurationReport, reconfigure
+from rpgrip.planner.reconfiguration_executor import ReconfigurationReport, reconfigure
 from rpgrip.sim.scenes import get_scene, scene_obstacles
 from rpgrip.sim.sensors import SensorErrors
 from rpgrip.sim.simulator import SimOptions, Simulator

@@ -64,6 +64,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.arm_driver import JointTrajectory
 from rpgrip.host.arm_model import IKFailed
+from rpgrip.host.cell import Pose
 from rpgrip.host.collision import CollisionChecker
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import (
@@ -78,7 +79,7 @@ from rpgrip.host.motion import (
     dense_check,
 )
 from rpgrip.host.spec import DEG, GRASP_FRAME, N_RP, GripperSpec
-from rpgrip.planner.reconfiguration import (
+from rpgrip.planner.reconfiguration_plan import (
     PlannerOptions,
     ReconfigurationError,
     ReconfigurationPlan,
@@ -88,7 +89,6 @@ from rpgrip.planner.reconfiguration import (
     plan_reconfiguration,
     poses_close,
 )
-from rpgrip.sim.scenes import Pose
 
 FloatArray = NDArray[np.float64]
 

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_FINGERS, N_FLEXION, N_JOINTS, N_RP
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.contact_model import ContactModelError
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.enclosure import EnclosureCheck

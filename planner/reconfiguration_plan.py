@@ -13,7 +13,7 @@ waypoints is the arm's job (`rpgrip.host.motion`).
   ends (f^int(h_begin) = a^R[0], f^int(h_end) = a^R[-1]).
 - `default_trajectories` builds the four trajectories (increase / decrease for
   rp1 and rp2) from `FixtureGeometry`, one dataclass of named parameters,
-  relative to the fixture pose of the work cell (`rpgrip.sim.scenes`).
+  relative to the fixture pose of the work cell (`rpgrip.host.cell`).
 - `plan_reconfiguration` selects at most two trajectories (tolerance delta),
   orders them, runs each push from f^int(current) to f^int(target), leads the
   approach to f^int(current) (the pre-contact waypoints carried along, so the
@@ -21,7 +21,7 @@ waypoints is the arm's job (`rpgrip.host.motion`).
   from the post along the contact normal and rolls the approach back, and
   shortens the approach waypoints that consecutive trajectories share. Its
   output, `ReconfigurationPlan.segments`, is the ordered list of waypoint
-  sequences to execute open loop (`rpgrip.planner.reconfigure`), each marked
+  sequences to execute open loop (`rpgrip.planner.reconfiguration_executor`), each marked
   approach / push / rollback, every one starting where the previous one ended
   (paper Fig. 12).
 
@@ -52,14 +52,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
+from rpgrip.host.cell import Cell, Pose, default_cell
 from rpgrip.host.spec import DEG, N_RP, GripperSpec, rp_direction
 from rpgrip.planner.errors import PlannerError
-from rpgrip.sim.scenes import FIXTURE_HEIGHT, FIXTURE_POSITION, FIXTURE_RADIUS, TABLE_TOP_Z, Pose
 
 # --- Errors ------------------------------------------------------------------------------
 
@@ -246,7 +247,7 @@ class ReconfigurationTrajectory:
 class FixtureGeometry:
     """Where and how the fingers are pushed against the fixture post.
 
-    Defaults are the work cell's (`rpgrip.sim.scenes`). Yaws are the world
+    Defaults are the default cell's (`FixtureGeometry.of(cell)` for another). Yaws are the world
     angle of the pushed finger's frame +x (before the tilt) while it touches
     the post; they pick which side of the post the palm stays on and were
     chosen so the palm stays between the post and the arm base.
@@ -259,9 +260,9 @@ class FixtureGeometry:
     the contact is the same face-on-cylinder line, and leans the palm normal
     towards the arm base, which puts the wrist out of the elbow's way."""
 
-    fixture_xy: tuple[float, float] = FIXTURE_POSITION
-    fixture_radius: float = FIXTURE_RADIUS
-    fixture_top_z: float = TABLE_TOP_Z + FIXTURE_HEIGHT
+    fixture_xy: tuple[float, float] = default_cell().fixture.position
+    fixture_radius: float = default_cell().fixture.radius
+    fixture_top_z: float = default_cell().table_top_z + default_cell().fixture.height
     tilt: float = 30.0 * DEG  # finger axis from vertical, about the contact normal
     contact_along: float = 0.125  # m, from the finger base along its axis (distal link)
     contact_depth: float = 0.010  # m, that contact point below the post top
@@ -284,6 +285,13 @@ class FixtureGeometry:
     )
     step: float = 5.0 * DEG  # spacing of the reconfiguration waypoints
     rotation_weight: float = 0.05  # m/rad, distances along trajectories
+
+    @classmethod
+    def of(cls, cell: Cell, **overrides: Any) -> FixtureGeometry:
+        """The geometry of `cell`'s fixture (other fields as given, or default)."""
+        f = cell.fixture
+        return cls(fixture_xy=f.position, fixture_radius=f.radius,
+                   fixture_top_z=cell.table_top_z + f.height, **overrides)  # fmt: skip
 
 
 def _mat(pose: Pose) -> NDArray[np.float64]:
