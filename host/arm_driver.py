@@ -28,15 +28,10 @@ from __future__ import annotations
 
 import abc
 import bisect
-import contextlib
 import enum
-import errno
-import json
 import math
-import socket
-import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from types import TracebackType
 from typing import Any
 
@@ -50,13 +45,13 @@ from rpgrip.host.errors import (
     ProtocolError,
     VersionMismatch,
 )
+from rpgrip.host.json_channel import JsonChannel, parse_endpoint
 
 FloatArray = NDArray[np.float64]
 
 ARM_PROTOCOL_VERSION = 1
 """Version of the arm endpoint's wire protocol (sim/arm_server.py)."""
-MAX_MESSAGE_BYTES = 32 * 1024 * 1024
-"""Longest message line either side accepts (a 20 000-point trajectory is ~6 MB)."""
+ARM_LABEL = "arm endpoint"
 
 _LIMIT_RTOL = 1e-6  # slack on limit checks, for values computed right at a limit
 _POS_ATOL = 1e-9
@@ -427,124 +422,12 @@ class ArmDriver(abc.ABC):
 # --- the simulator's arm endpoint -------------------------------------------------
 
 
-def parse_endpoint(endpoint: str) -> str:
-    """'unix:/path/arm.sock' -> '/path/arm.sock'."""
-    scheme, sep, path = endpoint.partition(":")
-    if not sep or scheme != "unix" or not path:
-        raise ValueError(f"arm endpoint {endpoint!r}: expected 'unix:/path/to/socket'")
-    return path
-
-
 _REMOTE_ERRORS: dict[str, type[Exception]] = {
     "TrajectoryRejected": TrajectoryRejected,
     "CommandRejected": CommandRejected,
     "Stalled": CommTimeout,
     "ProtocolError": ProtocolError,
 }
-
-
-@dataclass
-class _Channel:
-    """One socket: newline-delimited JSON requests and replies, matched by id.
-    A reply to an earlier request that timed out is read and dropped."""
-
-    path: str
-    sock: socket.socket
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    buf: bytearray = field(default_factory=bytearray)
-    next_id: int = 0
-    broken: str = ""
-
-    @classmethod
-    def open(cls, path: str, timeout: float) -> _Channel:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.settimeout(timeout)
-        try:
-            sock.connect(path)
-        except (FileNotFoundError, ConnectionRefusedError) as exc:
-            sock.close()
-            raise DeviceNotConnected(
-                f"no arm endpoint at {path} ({exc.strerror}): is the simulator running?"
-            ) from None
-        except TimeoutError:
-            sock.close()
-            raise CommTimeout(f"arm endpoint {path}: connect timed out") from None
-        except OSError as exc:
-            sock.close()
-            raise DeviceNotConnected(f"arm endpoint {path}: {exc}") from None
-        return cls(path, sock)
-
-    def close(self) -> None:
-        self.broken = self.broken or "closed"
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)
-        self.sock.close()
-
-    def _lost(self, why: str) -> DeviceNotConnected:
-        self.broken = why
-        with contextlib.suppress(OSError):
-            self.sock.close()
-        return DeviceNotConnected(f"arm endpoint {self.path}: {why}; connect() again")
-
-    def request(self, msg: dict[str, Any], timeout: float) -> dict[str, Any]:
-        with self.lock:
-            if self.broken:
-                raise DeviceNotConnected(
-                    f"arm endpoint {self.path}: {self.broken}; connect() again"
-                )
-            self.next_id += 1
-            rid = self.next_id
-            line = json.dumps({**msg, "id": rid}, separators=(",", ":")).encode() + b"\n"
-            deadline = time.monotonic() + timeout
-            try:
-                self.sock.settimeout(timeout)
-                self.sock.sendall(line)
-            except TimeoutError:
-                # part of the line may be out: the stream cannot be trusted any more
-                self._lost("a send timed out")
-                raise CommTimeout(
-                    f"arm endpoint {self.path}: sending {msg.get('op')!r} timed out; "
-                    "connect() again"
-                ) from None
-            except OSError as exc:
-                raise self._lost(f"connection lost ({exc.strerror})") from None
-            try:
-                while True:
-                    reply = self._read_line(deadline)
-                    if reply.get("id") == rid:
-                        return reply
-            except TimeoutError:
-                raise CommTimeout(
-                    f"arm endpoint {self.path}: no answer to {msg.get('op')!r} within {timeout} s"
-                ) from None
-            except OSError as exc:
-                if exc.errno in (errno.EPIPE, errno.ECONNRESET, errno.EBADF, errno.ENOTCONN):
-                    raise self._lost(f"connection lost ({exc.strerror})") from None
-                raise
-
-    def _read_line(self, deadline: float) -> dict[str, Any]:
-        while True:
-            nl = self.buf.find(b"\n")
-            if nl >= 0:
-                raw = bytes(self.buf[:nl])
-                del self.buf[: nl + 1]
-                try:
-                    reply = json.loads(raw)
-                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    raise ProtocolError(f"arm endpoint: not a JSON reply ({exc})") from None
-                if not isinstance(reply, dict):
-                    raise ProtocolError(f"arm endpoint: reply is not an object: {raw[:80]!r}")
-                return reply
-            if len(self.buf) > MAX_MESSAGE_BYTES:
-                raise self._lost("reply longer than MAX_MESSAGE_BYTES")
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise TimeoutError
-            self.sock.settimeout(remaining)
-            chunk = self.sock.recv(65536)
-            if not chunk:
-                raise self._lost("the simulator closed the connection")
-            self.buf += chunk
 
 
 class SimArmDriver(ArmDriver):
@@ -559,8 +442,8 @@ class SimArmDriver(ArmDriver):
         self.endpoint = endpoint
         self.path = parse_endpoint(endpoint)
         self.timeout = timeout
-        self._cmd: _Channel | None = None
-        self._waiter: _Channel | None = None
+        self._cmd: JsonChannel | None = None
+        self._waiter: JsonChannel | None = None
         self._names: tuple[str, ...] = ()
         self._limits: JointLimits | None = None
         self._goal: int | None = None
@@ -571,8 +454,8 @@ class SimArmDriver(ArmDriver):
     def connect(self) -> SimArmDriver:
         """(Re)connect and read the arm's joints and limits."""
         self.close()
-        self._cmd = _Channel.open(self.path, self.timeout)
-        self._waiter = _Channel.open(self.path, self.timeout)
+        self._cmd = JsonChannel.open(self.path, self.timeout, ARM_LABEL)
+        self._waiter = JsonChannel.open(self.path, self.timeout, ARM_LABEL)
         try:
             info = self._request("info")
             if info.get("protocol") != ARM_PROTOCOL_VERSION:
@@ -609,7 +492,7 @@ class SimArmDriver(ArmDriver):
         self,
         op: str,
         *,
-        channel: _Channel | None = None,
+        channel: JsonChannel | None = None,
         timeout: float | None = None,
         **fields: Any,
     ) -> dict[str, Any]:

@@ -8,9 +8,22 @@ when their devices answer; for hardware, write it by hand:
     ends = Endpoints.load("e.json")
     with Gripper.from_endpoints("e.json", sensor_model=model) as g: ...
 
+A whole cell (arm and camera too), as `rpgrip grasp` and `rpgrip teach` take it:
+
+    {"sensor_port": "/dev/ttyUSB0", "servo_port": "/dev/ttyUSB1",
+     "arm_kind": "socket", "arm_endpoint": "unix:/run/iiwa-bridge/arm.sock",
+     "camera_kind": "realsense", "cell": "my_cell.json"}
+
 Fields:
 - `sensor_port`, `servo_port`: serial port paths (a pty of the simulator, a USB adapter).
-- `arm_endpoint`: the arm driver's endpoint (`rpgrip sim`); absent without an arm.
+- `arm_endpoint`: the arm driver's endpoint; absent without an arm. `arm_kind`
+  picks the driver (`rpgrip.host.arm_driver.open_arm_driver`): "socket" (the
+  default) is the arm wire protocol of `rpgrip.sim.arm_server`'s docstring,
+  which `rpgrip sim` serves and a real arm's bridge process can serve too.
+- `camera_kind`: "sim" (the simulator's camera at `camera_endpoint`) or
+  "realsense" (`camera_endpoint`: its serial number, or absent for the only
+  one); absent without a camera (`rpgrip.host.camera.open_camera`).
+- `cell`: the work cell file (`rpgrip.host.cell`); absent: the default cell.
 - `bus_latency_ms`: the answer latency the host allows the servo bus in its
   timeouts (`DynamixelBus(latency_ms=...)`), set by whoever runs the devices: an
   emulated bus shares the cores with the physics and other work and answers later
@@ -38,7 +51,10 @@ class EndpointsError(FileFormatError):
 
 
 _REQUIRED = ("sensor_port", "servo_port")
-_OPTIONAL = ("arm_endpoint", "bus_latency_ms")
+_OPTIONAL = ("arm_endpoint", "arm_kind", "camera_kind", "camera_endpoint", "cell",
+             "bus_latency_ms")  # fmt: skip
+ARM_KINDS = ("socket", "sim")  # one driver: the arm wire protocol; "sim" says who serves it
+CAMERA_KINDS = ("sim", "realsense")
 
 
 @dataclass(frozen=True)
@@ -49,12 +65,30 @@ class Endpoints:
     servo_port: str
     arm_endpoint: str | None = None
     bus_latency_ms: float | None = None
+    arm_kind: str = "socket"
+    camera_kind: str | None = None
+    camera_endpoint: str | None = None
+    cell: str | None = None
 
     def __post_init__(self) -> None:
         for name in _REQUIRED:
             _check_path(name, getattr(self, name))
-        if self.arm_endpoint is not None:
-            _check_path("arm_endpoint", self.arm_endpoint)
+        for name in ("arm_endpoint", "camera_endpoint", "cell"):
+            if getattr(self, name) is not None:
+                _check_path(name, getattr(self, name))
+        if self.arm_kind not in ARM_KINDS:
+            raise EndpointsError(
+                f"arm_kind {self.arm_kind!r}: use one of {', '.join(ARM_KINDS)} (a real arm "
+                "serves the arm wire protocol through its bridge)",
+                "arm_kind",
+            )
+        if self.camera_kind is not None and self.camera_kind not in CAMERA_KINDS:
+            raise EndpointsError(
+                f"camera_kind {self.camera_kind!r}: use one of {', '.join(CAMERA_KINDS)}",
+                "camera_kind",
+            )
+        if self.camera_kind == "sim" and self.camera_endpoint is None:
+            raise EndpointsError("camera_kind 'sim' needs a camera_endpoint", "camera_endpoint")
         latency = self.bus_latency_ms
         if latency is not None:
             ok = isinstance(latency, int | float) and not isinstance(latency, bool)
@@ -68,8 +102,11 @@ class Endpoints:
     def to_dict(self) -> dict[str, Any]:
         """The file's content; optional fields that are not set are left out."""
         out: dict[str, Any] = {"sensor_port": self.sensor_port, "servo_port": self.servo_port}
-        if self.arm_endpoint is not None:
-            out["arm_endpoint"] = self.arm_endpoint
+        for name in ("arm_endpoint", "camera_kind", "camera_endpoint", "cell"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        if self.arm_kind != "socket":  # the default is left out
+            out["arm_kind"] = self.arm_kind
         if self.bus_latency_ms is not None:
             out["bus_latency_ms"] = float(self.bus_latency_ms)
         return out

@@ -53,15 +53,10 @@ Times: `t`, `sim_time` and report durations are simulation seconds; `wait` and
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import logging
 import math
-import os
-import shutil
-import socket
-import tempfile
 import threading
 import time
 from collections import OrderedDict
@@ -74,7 +69,6 @@ import numpy as np
 
 from rpgrip.host.arm_driver import (
     ARM_PROTOCOL_VERSION,
-    MAX_MESSAGE_BYTES,
     ExecutionReport,
     ExecutionStatus,
     FloatArray,
@@ -83,6 +77,7 @@ from rpgrip.host.arm_driver import (
     TrajectoryRejected,
 )
 from rpgrip.host.errors import CommandRejected
+from rpgrip.sim.json_server import JsonLineServer
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +163,7 @@ class _Goal:
         )
 
 
-class ArmServer:
+class ArmServer(JsonLineServer):
     """The arm endpoint (see the module docstring for the protocol).
 
     Construct it before the physics loop starts (or while holding the loop's
@@ -216,21 +211,7 @@ class ArmServer:
         self._closed = False
         backend.set_targets(self._q.copy(), np.zeros_like(self._q))
 
-        self._dir: str | None = None
-        if path is None:
-            self._dir = tempfile.mkdtemp(prefix="rpgrip-arm-")
-            path = os.path.join(self._dir, "arm.sock")
-        self.path = path
-        self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self._listener.bind(path)
-        self._listener.listen(8)
-        self._clients: set[socket.socket] = set()
-        self._accept_thread = threading.Thread(target=self._accept, name="arm-accept", daemon=True)
-        self._accept_thread.start()
-
-    @property
-    def endpoint(self) -> str:
-        return f"unix:{self.path}"
+        super().__init__("arm", path)
 
     @property
     def ticks(self) -> int:
@@ -295,59 +276,6 @@ class ArmServer:
         return 0.0 if g.start_time is None else sim_time - g.start_time
 
     # --- the socket side --------------------------------------------------------
-    def _accept(self) -> None:
-        while True:
-            try:
-                conn, _ = self._listener.accept()
-            except OSError:
-                return
-            with self._lock:
-                if self._closed:
-                    conn.close()
-                    return
-                self._clients.add(conn)
-            threading.Thread(target=self._serve, args=(conn,), name="arm-conn", daemon=True).start()
-
-    def _serve(self, conn: socket.socket) -> None:
-        buf = bytearray()
-        try:
-            while True:
-                nl = buf.find(b"\n")
-                if nl < 0:
-                    if len(buf) > MAX_MESSAGE_BYTES:
-                        self._send(conn, self._error(None, "ProtocolError", "message too long"))
-                        return
-                    chunk = conn.recv(1 << 20)
-                    if not chunk:
-                        return
-                    buf += chunk
-                    continue
-                line = bytes(buf[:nl])
-                del buf[: nl + 1]
-                if line.strip():
-                    self._send(conn, self._handle_line(line))
-        except OSError:
-            return
-        finally:
-            with self._lock:
-                self._clients.discard(conn)
-            conn.close()
-
-    @staticmethod
-    def _send(conn: socket.socket, reply: dict[str, Any]) -> None:
-        try:
-            data = json.dumps(reply, separators=(",", ":"), allow_nan=False)
-        except ValueError:  # a NaN in a reply: say so rather than send bad JSON
-            data = json.dumps(
-                {
-                    "id": reply.get("id"),
-                    "ok": False,
-                    "error": "ProtocolError",
-                    "message": "the server produced a non-finite number",
-                }
-            )
-        conn.sendall(data.encode() + b"\n")
-
     def _error(self, rid: Any, kind: str, message: str) -> dict[str, Any]:
         return {
             "id": rid,
@@ -357,7 +285,7 @@ class ArmServer:
             "sim_time": self._sim_time,
         }
 
-    def _handle_line(self, line: bytes) -> dict[str, Any]:
+    def handle_line(self, line: bytes) -> dict[str, Any]:
         try:
             req = json.loads(line)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -485,19 +413,8 @@ class ArmServer:
             if self._closed:
                 return
             self._closed = True
-            clients = list(self._clients)
             self._cond.notify_all()
-        with contextlib.suppress(OSError):
-            self._listener.shutdown(socket.SHUT_RDWR)
-        self._listener.close()
-        for c in clients:
-            with contextlib.suppress(OSError):
-                c.shutdown(socket.SHUT_RDWR)
-        self._accept_thread.join(timeout=2.0)
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)
-        if self._dir is not None:
-            shutil.rmtree(self._dir, ignore_errors=True)
+        self.close_listener()
 
     def __enter__(self) -> ArmServer:
         return self

@@ -28,6 +28,7 @@ import functools
 import hashlib
 import json
 import os
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -38,13 +39,13 @@ from typing import Any
 import numpy as np
 
 from rpgrip.host.files import write_json_atomic
+from rpgrip.planner.grasp_sequence import GraspAttempt, GraspObserver
 from rpgrip.sim.jobs import run_jobs
 from rpgrip.sim.objects import ObjectSpec, parse_object_line
 from rpgrip.sim.stats import format_rate, wilson_interval
 
 MODEL_SETS = ("estimated", "optimised")
 DEFAULT_WORK_DIR = Path("build/grasp")
-RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfiguration
 TRIAL_TIMEOUT = 420.0  # s wall, per trial process
 RECORD_TIMEOUT = 240.0
 CALIBRATE_TIMEOUT = 900.0
@@ -101,25 +102,24 @@ def candidates_fingerprint(candidates: Sequence[Any]) -> str:
     return fingerprint(np.array(rows) if rows else np.zeros((0,)))
 
 
-@contextlib.contextmanager
-def connect_host(sim: Any, sensor_model: str | None) -> Iterator[tuple[Any, Any]]:
-    """The host side on a running simulator, as on the cell: an `Arm` (with the
-    scene's obstacles) over the arm endpoint and a `Gripper` over the two ports,
-    with the sensor model from `sensor_model` (a JSON path; None: nominal)."""
-    from rpgrip.host.arm_driver import SimArmDriver
-    from rpgrip.host.gripper import Gripper
-    from rpgrip.host.motion import Arm
+def host_cell(sim: Any, sensor_model: str | None, camera: bool = False) -> Any:
+    """The host side on a running simulator, as on the cell: `WorkCell.open` on
+    the simulator's endpoints (the arm with the cell's obstacles, the gripper,
+    and with `camera` the camera), with the sensor model from `sensor_model` (a
+    JSON path; None: nominal). The bus latency the simulator's servos need comes
+    with the endpoints."""
     from rpgrip.host.sensor_model import SensorModel
-    from rpgrip.sim.scenes import get_scene, scene_obstacles
+    from rpgrip.host.workcell import WorkCell
 
     model = SensorModel.nominal() if sensor_model is None else SensorModel.load(sensor_model)
-    ends = sim.endpoints  # the bus latency the simulator's servos need comes with them
-    with (
-        SimArmDriver(ends.arm_endpoint) as driver,
-        Gripper.from_endpoints(ends, sensor_model=model) as gripper,
-    ):
-        obstacles = scene_obstacles(get_scene(sim.options.scene).elements)
-        yield Arm(driver, obstacles=obstacles), gripper
+    return WorkCell.open(sim.endpoints, sensor_model=model, camera=camera)
+
+
+@contextlib.contextmanager
+def connect_host(sim: Any, sensor_model: str | None) -> Iterator[tuple[Any, Any]]:
+    """`host_cell`'s `Arm` and `Gripper`, for code that needs no camera."""
+    with host_cell(sim, sensor_model) as cell:
+        yield cell.arm, cell.gripper
 
 
 @dataclass
@@ -171,44 +171,80 @@ def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
         seconds[name] = round(seconds.get(name, 0.0) + time.perf_counter() - t0, 3)
 
 
+class _TrialObserver(GraspObserver):
+    """The benchmark's eyes on a trial: ground truth at each step of the SDK's
+    grasp sequence (where the object is, whether it stays up), and the physics
+    held until the grasp is chosen (lockstep: the same seed sees and decides
+    the same, whatever the machine's load)."""
+
+    def __init__(self, sim: Any, name: str, res: TrialResult, snap: Path | None, tag: str):
+        self.sim, self.name, self.res, self.snap, self.tag = sim, name, res, snap, tag
+        self.start: np.ndarray | None = None  # the object's centre before the approach
+        self.pushed = 0.0  # m it moved from there by the end of the grip
+        self.lift_start: np.ndarray | None = None  # and its centre before the lift
+        self.outcome: Any = None  # the judged hold (`judge.HoldOutcome`), once lifted
+
+    def captured(self, capture: Any, cloud: np.ndarray) -> None:
+        self.res.fingerprints["object_pose"] = fingerprint(self.sim.object_pose(self.name))
+        self.res.fingerprints["cloud"] = fingerprint(cloud)
+
+    def planned(self, attempt: GraspAttempt) -> None:
+        self.res.fingerprints["candidates"] = candidates_fingerprint(attempt.ranked)
+
+    def decided(self, attempt: GraspAttempt) -> None:
+        if attempt.reach is not None:
+            self.res.fingerprints["chosen"] = fingerprint([attempt.rank], attempt.reach.pose)
+        self.sim.resume()  # the world moves again: the arm goes for it
+
+    def approaching(self, attempt: GraspAttempt) -> None:
+        self.start = self.sim.object_centre(self.name)
+
+    def at_grasp(self, attempt: GraspAttempt) -> None:
+        assert self.start is not None
+        moved = np.linalg.norm(self.sim.object_centre(self.name) - self.start)
+        self.res.pushed_on_line_cm = round(float(moved) * 100, 2)
+
+    def gripped(self, attempt: GraspAttempt) -> None:
+        assert self.start is not None
+        self.pushed = float(np.linalg.norm(self.sim.object_centre(self.name) - self.start))
+        self.res.pushed_on_approach_cm = round(self.pushed * 100, 2)
+        self._snapshot("grip")
+        self.lift_start = self.sim.object_centre(self.name)
+
+    def holding(self, attempt: GraspAttempt) -> None:
+        from rpgrip.sim.judge import judge_hold
+
+        assert self.lift_start is not None
+        self.outcome = judge_hold(self.sim, self.name, self.lift_start)
+        self._snapshot("lifted")
+
+    def _snapshot(self, what: str) -> None:
+        if self.snap is not None:
+            path = self.snap / f"{self.tag}_{what}.png"
+            self.res.snapshots.append(str(self.sim.snapshot_object(path, self.name)))
+
+
 def run_trial(spec: TrialSpec) -> TrialResult:
-    """One trial, in this process (the worker's entry point)."""
+    """One trial, in this process (the worker's entry point): the SDK's
+    `grasp_object` on the simulator's endpoints, judged by ground truth."""
     from rpgrip.host.errors import RpgripError
     from rpgrip.host.motion import ExecutionFailed, PlanningFailed, seed_planners
-    from rpgrip.planner.errors import PlannerError
-    from rpgrip.planner.execution import (
-        CAPTURE_Q,
-        GraspExecutionError,
-        approach_open,
-        capture_object_cloud,
-        choose_grasp,
-        grip,
-        object_obstacle,
-        support_patch,
-    )
-    from rpgrip.planner.grasp_optimisation import NoFeasibleGraspError
-    from rpgrip.planner.model import GraspModel, plan_grasps
-    from rpgrip.planner.reconfiguration import ReconfigurationError
-    from rpgrip.planner.reconfigure import reconfigure
-    from rpgrip.sim.judge import lift_and_hold
+    from rpgrip.planner.execution import CAPTURE_Q
+    from rpgrip.planner.grasp_sequence import grasp_object
+    from rpgrip.planner.model import GraspModel
     from rpgrip.sim.loop import StallWatch
     from rpgrip.sim.simulator import SimOptions, Simulator
 
     res = TrialResult(spec.object_label, spec.pose, spec.seed, spec.model_set)
-
-    def stage(name: str) -> contextlib.AbstractContextManager[None]:
-        return _timed(res.seconds, name)
-
     obj = parse_object_line(spec.object_line)
     assert obj is not None
     seed_planners(spec.seed)
     t_all = time.perf_counter()
-    with stage("start"):
+    with _timed(res.seconds, "start"):
         model = GraspModel.load(spec.model_path)
         # The arm starts parked at the capture pose and the physics held (lockstep)
         # until the grasp is chosen: the camera sees the object exactly as it
-        # settled, and the planner and the IK start from the same joints, so that
-        # the same seed sees and decides the same, whatever the machine's load.
+        # settled, and the planner and the IK start from the same joints.
         sim = Simulator(
             SimOptions(scene="grasp", objects=[obj], seed=spec.seed,
                        device_seed=spec.device_seed, firmware=spec.firmware,
@@ -221,79 +257,26 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         name = sim.object_names()[0]
         snap = Path(spec.snapshot_dir) if spec.snapshot_dir else None
         tag = f"{spec.object_label}_p{spec.pose}_{spec.model_set}"
-        with connect_host(sim, spec.sensor_model) as (arm, gripper):
+        eyes = _TrialObserver(sim, name, res, snap, tag)
+        with host_cell(sim, spec.sensor_model, camera=True) as cell:
+            assert cell.camera is not None
             try:
-                with stage("capture"):
-                    raw = sim.point_cloud()
-                    cloud = capture_object_cloud(raw)
-                    table = support_patch(raw, cloud)
-                    camera = sim.camera_position()
-                    arm.set_target(object_obstacle(cloud))
-                res.fingerprints["object_pose"] = fingerprint(sim.object_pose(name))
-                res.fingerprints["cloud"] = fingerprint(cloud)
-                with stage("plan"):
-                    candidates = plan_grasps(
-                        model, cloud, camera=camera, support=table,
-                        rng=np.random.default_rng(spec.seed), top_k=spec.top_k,
-                    )  # fmt: skip
-                res.candidates = len(candidates)
-                res.fingerprints["candidates"] = candidates_fingerprint(candidates)
-                with stage("choose"):
-                    try:
-                        rank, reach = choose_grasp(arm, candidates)
-                    finally:
-                        sim.resume()  # the world moves again: the arm goes for it
-                chosen = candidates[rank]
-                res.fingerprints["chosen"] = fingerprint([rank], reach.pose)
-                res.rank, res.grasp, res.grasp_name = rank, int(chosen.grasp), chosen.name
-                for field_name, value in (
-                    ("enclosure_mm", chosen.enclosure),
-                    ("intrusion_mm", chosen.intrusion),
-                    ("clearance_mm", chosen.clearance),
-                ):
-                    if np.isfinite(value):
-                        setattr(res, field_name, round(value * 1000, 1))
-                res.raised_mm = round(reach.lift * 1000, 1)
-                rp_now = gripper.joint_state().h_c[:2]
-                res.rp_before_deg = [round(float(v), 1) for v in np.degrees(rp_now)]
-                res.rp_target_deg = [round(float(v), 1) for v in np.degrees(chosen.h_c[:2])]
-                if np.degrees(np.abs(chosen.h_c[:2] - rp_now)).max() > RP_TOLERANCE_DEG:
-                    with stage("reconfigure"):
-                        res.reconfigured = True
-                        try:
-                            reconfigure(arm, gripper, chosen.h_c[:2])
-                        except (ReconfigurationError, PlanningFailed, ExecutionFailed) as exc:
-                            raise GraspExecutionError(
-                                f"{type(exc).__name__}: {exc}", "reconfiguration failed"
-                            ) from exc
-                start = sim.object_centre(name)
-                with stage("approach_grip"):
-                    approach_open(arm, reach.pose, chosen.h_c)
-                    res.pushed_on_line_cm = round(
-                        float(np.linalg.norm(sim.object_centre(name) - start)) * 100, 2
-                    )
-                    grip(gripper, chosen.motor)
-                pushed = float(np.linalg.norm(sim.object_centre(name) - start))
-                res.pushed_on_approach_cm = round(pushed * 100, 2)
-                if snap is not None:
-                    res.snapshots.append(str(sim.snapshot_object(snap / f"{tag}_grip.png", name)))
-                with stage("lift_hold"):
-                    outcome = lift_and_hold(sim, arm, gripper, name)
-                if snap is not None:
-                    res.snapshots.append(str(sim.snapshot_object(snap / f"{tag}_lifted.png", name)))
-                res.success, res.lifted_cm = outcome.success, round(outcome.lifted * 100, 2)
-                res.reason = outcome.reason
-                if not outcome.success and pushed > PUSHED_ON_APPROACH:
-                    res.reason = "collision"
-                    res.message = f"the object was pushed {pushed * 100:.1f} cm on the approach"
-            except NoFeasibleGraspError as exc:
-                res.reason, res.message = "no feasible grasp", str(exc)
-            except GraspExecutionError as exc:
-                res.reason, res.message = exc.stage, str(exc)
+                attempt = grasp_object(
+                    cell.arm, cell.gripper, cell.camera, model, cell=cell.cell,
+                    rng=np.random.default_rng(spec.seed), top_k=spec.top_k, observer=eyes,
+                )  # fmt: skip
+                _copy_attempt(attempt, res)
+                outcome = eyes.outcome
+                if outcome is not None:
+                    res.success, res.lifted_cm = outcome.success, round(outcome.lifted * 100, 2)
+                    res.reason = outcome.reason
+                    if not outcome.success and eyes.pushed > PUSHED_ON_APPROACH:
+                        res.reason = "collision"
+                        res.message = (
+                            f"the object was pushed {eyes.pushed * 100:.1f} cm on the approach"
+                        )
             except (PlanningFailed, ExecutionFailed) as exc:  # the move to the capture pose
                 res.reason, res.message = "arm motion failed", f"{type(exc).__name__}: {exc}"
-            except PlannerError as exc:
-                res.reason, res.message = "planning failed", f"{type(exc).__name__}: {exc}"
             except RpgripError as exc:
                 res.reason, res.message = "device error", f"{type(exc).__name__}: {exc}"
     finally:
@@ -308,6 +291,18 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         sim.stop()
         res.seconds["total"] = round(time.perf_counter() - t_all, 3)
     return res
+
+
+def _copy_attempt(attempt: GraspAttempt, res: TrialResult) -> None:
+    """The SDK's account of the attempt into the trial's row."""
+    res.reason, res.message = attempt.reason, attempt.message
+    res.seconds.update(attempt.seconds)
+    res.candidates, res.rank, res.grasp = attempt.candidates, attempt.rank, attempt.grasp
+    res.grasp_name = attempt.grasp_name
+    res.enclosure_mm, res.intrusion_mm = attempt.enclosure_mm, attempt.intrusion_mm
+    res.clearance_mm, res.raised_mm = attempt.clearance_mm, attempt.raised_mm
+    res.rp_target_deg, res.rp_before_deg = attempt.rp_target_deg, attempt.rp_before_deg
+    res.reconfigured = attempt.reconfigured
 
 
 @dataclass(frozen=True)
@@ -346,19 +341,27 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
 
 
 class Progress:
-    """A one-line progress bar on stdout (a line per update when not a terminal)."""
+    """Progress of a batch of jobs through tqdm: a bar on a terminal (disabled in
+    a log), and one line per finished job above it, so a log keeps every outcome."""
 
-    def __init__(self, total: int, label: str, width: int = 30) -> None:
-        self.total, self.label, self.width, self.done = total, label, width, 0
+    def __init__(self, total: int, label: str) -> None:
+        from tqdm import tqdm
+
+        self.total, self.label, self.done = total, label, 0
         self.t0 = time.perf_counter()
+        self._tqdm = tqdm
+        self.bar = tqdm(total=total, desc=f"  {label}", file=sys.stdout, disable=None,
+                        leave=False, dynamic_ncols=True)  # fmt: skip
 
     def update(self, note: str) -> None:
         self.done += 1
-        filled = int(self.width * self.done / max(1, self.total))
-        bar = "#" * filled + "-" * (self.width - filled)
         elapsed = time.perf_counter() - self.t0
-        print(f"  {self.label} [{bar}] {self.done}/{self.total} {elapsed:5.0f}s  {note}",
-              flush=True)  # fmt: skip
+        self._tqdm.write(f"  {self.label} {self.done}/{self.total} {elapsed:5.0f}s  {note}",
+                         file=sys.stdout)  # fmt: skip
+        sys.stdout.flush()  # a log follows the run as it goes
+        self.bar.update(1)
+        if self.done >= self.total:
+            self.bar.close()
 
 
 # --- the experiment --------------------------------------------------------------------

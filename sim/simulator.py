@@ -34,29 +34,30 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270
+from rpgrip.host.arm_model import ARM_JOINT_NAMES
+from rpgrip.host.cell import Cell, Pose, default_cell, load_cell
+from rpgrip.host.dynamixel.control_table import TABLES_BY_NAME
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
+from rpgrip.host.urdf import write_arm_gripper_urdf
 from rpgrip.sim.arm_server import ArmServer, PybulletArmBackend
 from rpgrip.sim.camera import CameraNoise
-from rpgrip.sim.devices.dynamixel_emulator import DynamixelEmulator, EmulatedServo
+from rpgrip.sim.camera_server import CameraServer
+from rpgrip.sim.devices.dynamixel_emulator import (
+    HOST_BUS_LATENCY_MS,
+    DynamixelEmulator,
+    EmulatedServo,
+)
 from rpgrip.sim.gripper_physics import GripperPhysics, PybulletTendonPlant
 from rpgrip.sim.loop import PhysicsLoop
-from rpgrip.sim.models.urdf import write_arm_gripper_urdf
 from rpgrip.sim.objects import ObjectSpec
 from rpgrip.sim.sensors import JointSensors, SensorErrors
 from rpgrip.sim.world import World
 
 TIME_STEP = 1.0 / 1000.0  # the tendon model's stability limit (gripper_physics.max_dt)
-SERVO_TABLES = {"XM430-W350": XM430_W350, "XM540-W270": XM540_W270}
-# Arm joints with the gripper pointing down over the workspace, clear of the cage.
-HOME_Q = (0.0, 0.45, 0.0, -1.65, 0.0, 1.05, 0.0)
-# The servo-bus answer latency a host on this simulator should allow (Gripper's
-# bus_latency_ms), written to the endpoints (`Endpoints.bus_latency_ms`): a
-# timeout, not a delay; the emulated bus shares the cores with the physics, the
-# planner and other trials, and a loaded machine can leave its thread unscheduled
-# for tens of ms.
-HOST_BUS_LATENCY_MS = 50.0
+# Arm joints with the gripper pointing down over the workspace, clear of the cage
+# (the default cell's named pose "home").
+HOME_Q = default_cell().arm.named("home")
 RAY_BATCH = 8192  # rays per pybullet.rayTestBatch call (its limit is 16384)
 
 
@@ -78,8 +79,12 @@ class SimOptions:
     gui: bool = False
     real_time_factor: float = 1.0
     errors: bool = True
-    home_q: tuple[float, ...] = HOME_Q
+    home_q: tuple[float, ...] | None = None  # None: the cell's "home"
     spec: GripperSpec = field(default=DEFAULT_SPEC)
+    cell: str | None = None  # the work cell file; None: the default cell
+
+    def load_cell(self) -> Cell:
+        return load_cell(self.cell)
 
 
 @dataclass(frozen=True)
@@ -94,7 +99,7 @@ def arm_joint_indices(client: int, body: int) -> list[int]:
     out = []
     for j in range(p.getNumJoints(body, physicsClientId=client)):
         info = p.getJointInfo(body, j, physicsClientId=client)
-        if info[2] == p.JOINT_REVOLUTE and info[1].decode().startswith("lbr_iiwa_joint"):
+        if info[2] == p.JOINT_REVOLUTE and info[1].decode() in ARM_JOINT_NAMES:
             out.append(j)
     if len(out) != 7:
         raise RuntimeError(f"arm + gripper URDF has {len(out)} arm joints, expected 7")
@@ -123,8 +128,9 @@ class Simulator:
         """The world, robot and physics, not yet stepping (snapshots need no more)."""
         o = self.options
         noise = None if o.errors else CameraNoise.off()
+        cell = o.load_cell()
         world = World.from_scene(
-            o.scene, objects=o.objects, seed=o.seed, gui=o.gui, camera_noise=noise
+            o.scene, objects=o.objects, seed=o.seed, gui=o.gui, camera_noise=noise, cell=cell
         )
         self._stack.callback(world.close)
         self.world = world
@@ -132,7 +138,8 @@ class Simulator:
             world.camera.draw_extrinsic_error(self.device_seed)
         p.setTimeStep(TIME_STEP, physicsClientId=world.client)
         self.robot = world.add_robot(write_arm_gripper_urdf(), name="robot")
-        for j, q in zip(arm_joint_indices(world.client, self.robot), o.home_q, strict=True):
+        home = o.home_q if o.home_q is not None else cell.arm.named("home")
+        for j, q in zip(arm_joint_indices(world.client, self.robot), home, strict=True):
             p.resetJointState(self.robot, j, q, physicsClientId=world.client)
         self.physics = GripperPhysics(world.client, self.robot, o.spec)
         return self
@@ -158,7 +165,7 @@ class Simulator:
             servos = [
                 EmulatedServo(
                     s.servo_id,
-                    SERVO_TABLES[s.model],
+                    TABLES_BY_NAME[s.model],
                     PybulletTendonPlant(physics, s.finger),
                     tick_clock=lambda: loop.sim_time,
                 )
@@ -193,13 +200,38 @@ class Simulator:
         except BaseException:
             self.stop()
             raise
+        camera_endpoint = None
+        if self.world.camera is not None:
+            camera_endpoint = self._serve_camera().endpoint
         self._endpoints = SimEndpoints(
             sensor_port=board.port,
             servo_port=bus.path,
             arm_endpoint=server.endpoint,
+            arm_kind="sim",
+            camera_kind="sim" if camera_endpoint else None,
+            camera_endpoint=camera_endpoint,
+            cell=o.cell,
             bus_latency_ms=HOST_BUS_LATENCY_MS,
         )
         return self._endpoints
+
+    def _serve_camera(self) -> CameraServer:
+        """The depth camera on its endpoint: each capture renders between two steps."""
+        assert self.world is not None and self.world.camera is not None
+        camera = self.world.camera
+        i = camera.intrinsics
+        intrinsics = {"width": i.width, "height": i.height, "fov_deg": i.fov_deg,
+                      "near": i.near, "far": i.far}  # fmt: skip
+
+        def capture() -> tuple[np.ndarray, float, Pose]:
+            with self.locked():
+                points = camera.point_cloud()
+                t = self.loop.sim_time if self.loop is not None else 0.0
+                return points, t, camera.calibrated_pose
+
+        server = CameraServer(capture, intrinsics, camera.calibrated_pose)
+        self._stack.callback(server.close)
+        return server
 
     @contextlib.contextmanager
     def held(self) -> Iterator[None]:
@@ -388,7 +420,8 @@ def run_sim(options: SimOptions, endpoints_path: str) -> int:
         ends = sim.endpoints
         ends.save(endpoints_path)
         print(f"sensor board on {ends.sensor_port}, servos on {ends.servo_port}", flush=True)
-        print(f"arm on {ends.arm_endpoint}; endpoints in {endpoints_path}", flush=True)
+        camera = f", camera on {ends.camera_endpoint}" if ends.camera_endpoint else ""
+        print(f"arm on {ends.arm_endpoint}{camera}; endpoints in {endpoints_path}", flush=True)
         assert sim.loop is not None
         while sim.loop.running and not stop.wait(0.5):
             pass

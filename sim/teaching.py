@@ -3,8 +3,9 @@
 A `TaughtGrasp` is what the operator decides: which training object, the RP
 joint setting (turned by hand before the grasp), the palm pose relative to the
 object, and the motor command of the grip. `record_demonstration` executes it
-in a running `Simulator` over the real wire and records the demonstration
-through the real data path:
+in a running `Simulator` over the real wire, through the SDK's teaching path
+(`rpgrip.planner.teaching.teach`, the scripted operator playing the person),
+and records the demonstration through the real data path:
 
 - the point cloud: the depth camera (with its noise and calibration error),
   the arm out of view, cropped to the workspace above the table; the object
@@ -38,15 +39,12 @@ from scipy.spatial.transform import Rotation
 
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
-from rpgrip.host.spec import DEFAULT_SPEC, GRASP_FRAME
+from rpgrip.host.motor_command import MotorCommand
+from rpgrip.host.spec import DEFAULT_SPEC
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.enclosure import DEFAULT_CLEARANCE
-from rpgrip.planner.execution import (
-    CAPTURE_Q,
-    PREGRASP_OFFSET,
-    capture_object_cloud,
-    grip_command,
-)
+from rpgrip.planner.execution import PREGRASP_OFFSET, capture_object_cloud, grip_command
+from rpgrip.planner.teaching import Scan, teach
 from rpgrip.sim.judge import lift_and_hold
 from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
@@ -199,6 +197,48 @@ class DemonstrationRecord:
         return asdict(self)
 
 
+class ScriptedOperator:
+    """The person of `planner.teaching.teach`, played by the simulator: the object
+    scanned on a turntable, the RP joints turned by hand, the hand placed from
+    the object's true pose and its top as seen from above."""
+
+    def __init__(
+        self,
+        sim: Simulator,
+        name: str,
+        taught: TaughtGrasp,
+        views: int = TURNTABLE_VIEWS,
+        snapshots: str | Path | None = None,
+        log: Callable[[str], None] = lambda _m: None,
+    ) -> None:
+        self.sim, self.name, self.taught, self.views = sim, name, taught, views
+        self.snapshots, self.log = snapshots, log
+
+    def scan(self, camera: Any, cell: Any) -> Scan:
+        cloud, view_of_point, cameras = turntable_cloud(self.sim, self.name, self.views)
+        return Scan(cloud, cameras[0], view_of_point, cameras)
+
+    def set_rp_joints(self, gripper: Gripper) -> None:
+        self.sim.turn_rp_joints_by_hand([float(np.radians(a)) for a in self.taught.rp_deg])
+
+    def place_hand(self, arm: Arm, gripper: Gripper) -> None:
+        # The operator sees the object's top by eye: its surface from above, not the
+        # bounding box (pybullet's is up to 14 mm higher on a rotated hull).
+        top = float(self.sim.object_seen_from_above(self.name)[:, 2].max())
+        grasp_pose = self.taught.palm_pose(self.sim.object_pose(self.name), top)
+        self.log(f"{self.taught.name}: {self.taught.description}")
+        arm.approach(grasp_pose, PREGRASP_OFFSET)
+        self._snapshot("before")
+
+    def motor_command(self, gripper: Gripper) -> MotorCommand:
+        return grip_command(gripper, self.taught.effort, self.taught.travel)
+
+    def _snapshot(self, what: str) -> None:
+        if self.snapshots is not None:
+            path = Path(self.snapshots) / f"{self.taught.name}_{what}.png"
+            self.sim.snapshot_object(path, self.name)
+
+
 def record_demonstration(
     sim: Simulator,
     arm: Arm,
@@ -210,49 +250,25 @@ def record_demonstration(
     snapshots: str | Path | None = None,
     log: Callable[[str], None] = lambda _m: None,
 ) -> tuple[Demonstration | None, DemonstrationRecord]:
-    """Execute `taught` in `sim` and record it (saved to `out` if given; PNGs of
-    the grip and the lift into the folder `snapshots` if given)."""
+    """Teach `taught` in `sim` through the SDK's `teach` with the scripted
+    operator, check it by ground truth, and record it (saved to `out` if given;
+    PNGs of the grip and the lift into the folder `snapshots` if given)."""
     t0 = time.perf_counter()
     rec = DemonstrationRecord(taught.name, taught.object)
     name = sim.object_names()[0]
-    arm.move_to(np.asarray(CAPTURE_Q))
-    cloud, view_of_point, cameras = turntable_cloud(sim, name, views)
-    rec.cloud_points = int(cloud.shape[0])
-    gripper.open(timeout=5.0)
-    sim.turn_rp_joints_by_hand([float(np.radians(a)) for a in taught.rp_deg])
-    h_c_open = gripper.joint_state().h_c
-    arm.set_hand(h_c_open)
-    # The operator sees the object's top by eye: its surface from above, not the
-    # bounding box (pybullet's is up to 14 mm higher on a rotated hull).
-    top = float(sim.object_seen_from_above(name)[:, 2].max())
-    grasp_pose = taught.palm_pose(sim.object_pose(name), top)
-    log(f"{taught.name}: {taught.description}")
-    arm.approach(grasp_pose, PREGRASP_OFFSET)
-    if snapshots is not None:
-        sim.snapshot_object(Path(snapshots) / f"{taught.name}_before.png", name)
-    command = grip_command(gripper, taught.effort, taught.travel)
-    rec.verdict = gripper.grasp(command, timeout=6.0)
-    rec.rp_locked = dict(gripper.rp_locked)
-    state = gripper.joint_state()
-    truth = sim.true_joint_angles()
-    rec.h_c_error_deg = float(np.degrees(np.abs(state.h_c - truth).max()))
-    h_w = arm.model.frame_pose(GRASP_FRAME, arm.q, state.h_c)
-    rec.h_w_error_mm = float(np.linalg.norm(h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
-    demo = Demonstration(
-        cloud=cloud,
-        camera=cameras[0],
-        views=view_of_point,
-        cameras=cameras,
-        h_w=_rigid(h_w),
-        h_c=state.h_c,
-        motor=command,
-        object_name=taught.object,
+    operator = ScriptedOperator(sim, name, taught, views, snapshots, log)
+    demo, taught_rec = teach(arm, gripper, None, operator, object_name=taught.object)
+    rec.cloud_points, rec.verdict, rec.rp_locked = (
+        taught_rec.cloud_points,
+        taught_rec.verdict,
+        taught_rec.rp_locked,
     )
-    if snapshots is not None:
-        sim.snapshot_object(Path(snapshots) / f"{taught.name}_grip.png", name)
+    truth = sim.true_joint_angles()
+    rec.h_c_error_deg = float(np.degrees(np.abs(demo.h_c - truth).max()))
+    rec.h_w_error_mm = float(np.linalg.norm(demo.h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
+    operator._snapshot("grip")
     trial = lift_and_hold(sim, arm, gripper, name)
-    if snapshots is not None:
-        sim.snapshot_object(Path(snapshots) / f"{taught.name}_lifted.png", name)
+    operator._snapshot("lifted")
     rec.held, rec.reason = trial.success, trial.reason
     gripper.open(timeout=5.0)
     if out is not None:
@@ -295,15 +311,6 @@ def turntable_cloud(
         finally:
             world.set_pose(name, home)
     return np.vstack(parts), np.concatenate(owner), np.array(cameras)
-
-
-def _rigid(t: np.ndarray) -> np.ndarray:
-    """Re-orthonormalise a pose computed in floating point (FK products drift ~1e-12)."""
-    out = np.array(t, dtype=float)
-    u, _, vt = np.linalg.svd(out[:3, :3])
-    out[:3, :3] = u @ vt
-    out[3] = (0, 0, 0, 1)
-    return out
 
 
 def taught_grasps(numbers: Sequence[int] | None = None) -> list[TaughtGrasp]:

@@ -9,16 +9,26 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 
 @contextlib.contextmanager
-def rpgrip_endpoints(command: str, endpoints: Path, timeout: float = 60.0) -> Iterator[dict]:
-    """Start `rpgrip COMMAND --endpoints FILE`, yield the endpoints once written,
-    then SIGTERM it and assert it exited cleanly (its output in the message)."""
+def rpgrip_endpoints(
+    command: str, endpoints: Path, timeout: float = 60.0, extra: Sequence[str] = ()
+) -> Iterator[dict]:
+    """Start `rpgrip COMMAND --endpoints FILE [EXTRA...]`, yield the endpoints once
+    written, then SIGTERM it and assert it exited cleanly (its output in the message)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rpgrip.host.cli", command, "--endpoints", str(endpoints)],
+        [
+            sys.executable,
+            "-m",
+            "rpgrip.host.cli",
+            command,
+            "--endpoints",
+            str(endpoints),
+            *extra,
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

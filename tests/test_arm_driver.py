@@ -178,7 +178,8 @@ def _reply(conn: socket.socket, req: dict, **body) -> None:
 
 
 def test_no_server_is_device_not_connected():
-    with pytest.raises(DeviceNotConnected, match="is the simulator running"):
+    running = r"is the simulator \(or the device.s bridge\) running"
+    with pytest.raises(DeviceNotConnected, match=running):
         SimArmDriver("unix:/nonexistent/rpgrip/arm.sock")
 
 

@@ -7,12 +7,14 @@ import pytest
 from rpgrip_process import rpgrip_endpoints
 
 from rpgrip.host.arm_driver import SimArmDriver
+from rpgrip.host.camera import SimCamera
+from rpgrip.host.cell import default_cell
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import SENSOR_JOINTS
 from rpgrip.host.status import print_status
-from rpgrip.sim.simulator import HOST_BUS_LATENCY_MS, SimOptions, Simulator
+from rpgrip.sim.simulator import HOME_Q, HOST_BUS_LATENCY_MS, SimOptions, Simulator
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +43,7 @@ def test_host_reads_joint_states_that_match_the_physics(sim):
 def test_arm_endpoint_reports_the_home_pose(sim):
     with SimArmDriver(sim.endpoints.arm_endpoint) as arm:
         state = arm.joint_state()
-        assert np.allclose(state.q, sim.options.home_q, atol=0.02)
+        assert np.allclose(state.q, HOME_Q, atol=0.02)
 
 
 def test_snapshot_shows_something(sim, tmp_path):
@@ -55,8 +57,23 @@ def test_snapshot_shows_something(sim, tmp_path):
 
 def test_sim_process_serves_rpgrip_status(tmp_path):
     with rpgrip_endpoints("sim", tmp_path / "e.json") as ends:
-        assert set(ends) == {"sensor_port", "servo_port", "arm_endpoint", "bus_latency_ms"}
-        assert Endpoints.load(tmp_path / "e.json").bus_latency_ms == HOST_BUS_LATENCY_MS
+        assert set(ends) == {"sensor_port", "servo_port", "arm_endpoint", "arm_kind",
+                             "camera_kind", "camera_endpoint", "bus_latency_ms"}  # fmt: skip
+        loaded = Endpoints.load(tmp_path / "e.json")
+        assert loaded.bus_latency_ms == HOST_BUS_LATENCY_MS
+        assert (loaded.arm_kind, loaded.camera_kind) == ("sim", "sim")
+        # The camera over its endpoint: each capture a new image, world frame.
+        with SimCamera(ends["camera_endpoint"]) as camera:
+            first, second = camera.capture(), camera.capture()
+        eye = np.asarray(default_cell().camera.eye)
+        for shot in (first, second):
+            assert shot.points.shape[1] == 3 and len(shot.points) > 10_000
+            assert np.isfinite(shot.points).all()
+            assert np.linalg.norm(shot.camera_position - eye) < 0.005  # the extrinsic error
+            # most of what it sees is the table top (z = 0, tilted by the 1 degree error)
+            assert np.median(np.abs(shot.points[:, 2])) < 0.02
+        assert second.stamp >= first.stamp and second.received > first.received
+        assert not np.array_equal(first.points, second.points)  # fresh depth noise
         assert print_status(ends["sensor_port"], ends["servo_port"]) == 0
         with SimArmDriver(ends["arm_endpoint"]) as arm:
             q0 = arm.joint_state().q

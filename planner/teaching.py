@@ -1,0 +1,196 @@
+"""Teaching a grasp by demonstration on a cell: the path from the operator's grip
+to a demonstration file that `rpgrip learn` takes.
+
+    with WorkCell.open("e.json", sensor_model=model) as cell:
+        demo, record = teach(cell.arm, cell.gripper, cell.camera,
+                             ConsoleOperator(effort=0.6, rp_deg=(30, 30)), cell=cell.cell)
+        demo.save("demo.npz")
+
+The steps (paper section V.A):
+
+1. the arm to the cell's `capture` pose, out of the camera's view; the
+   operator's scan of the object (`Operator.scan`: one view from the cell's
+   camera, or more where the operator can turn the object on a turntable);
+2. the hand opened; the operator sets the RP joints (`Operator.set_rp_joints`:
+   by hand, as the joints turn freely while the tendons are slack);
+3. the operator places the open hand round the object (`Operator.place_hand`:
+   hand-guiding or jogging the arm);
+4. the hand closes with the operator's motor command (`Operator.motor_command`);
+5. recorded: h_c from the gripper's sensors through the sensor model, h_w from
+   the arm's measured joints through the kinematics, the cloud, the command.
+
+An `Operator` is the person. `ConsoleOperator` asks one at the terminal
+(`rpgrip teach`); in the simulator a scripted operator plays the person through
+this same function (`rpgrip.sim.teaching`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rpgrip.host.camera import CameraUnavailable, DepthCamera
+from rpgrip.host.cell import Cell, default_cell
+from rpgrip.host.gripper import Gripper
+from rpgrip.host.motion import Arm
+from rpgrip.host.motor_command import MotorCommand
+from rpgrip.host.spec import GRASP_FRAME
+from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.execution import capture_object_cloud, grip_command
+
+FloatArray = NDArray[np.float64]
+
+GRIP_TIMEOUT = 6.0  # s of the servos' clock for the taught grip to settle
+OPEN_TIMEOUT = 5.0
+
+
+@dataclass(frozen=True)
+class Scan:
+    """The operator's view(s) of the object: points (N, 3) world frame; with
+    several views, the view of each point (N,) and each view's camera (K, 3)."""
+
+    cloud: FloatArray
+    camera: FloatArray
+    views: NDArray[np.intp] | None = None
+    cameras: FloatArray | None = None
+
+
+class Operator(Protocol):
+    """The person teaching: what they see, set and do."""
+
+    def scan(self, camera: DepthCamera | None, cell: Cell) -> Scan: ...
+
+    def set_rp_joints(self, gripper: Gripper) -> None: ...
+
+    def place_hand(self, arm: Arm, gripper: Gripper) -> None: ...
+
+    def motor_command(self, gripper: Gripper) -> MotorCommand: ...
+
+
+def single_view(camera: DepthCamera | None, cell: Cell) -> Scan:
+    """One capture of the cell's camera, cropped to the workspace."""
+    if camera is None:
+        raise CameraUnavailable("teaching needs the cell's camera: name it in the endpoints "
+                                "(camera_kind)")  # fmt: skip
+    shot = camera.capture()
+    return Scan(capture_object_cloud(shot.points, cell.workspace.box), shot.camera_position)
+
+
+@dataclass
+class TeachingRecord:
+    """How the taught grip went: each finger's verdict and each RP latch."""
+
+    verdict: dict[int, str] = field(default_factory=dict)
+    rp_locked: dict[int, bool] = field(default_factory=dict)
+    cloud_points: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def teach(
+    arm: Arm,
+    gripper: Gripper,
+    camera: DepthCamera | None,
+    operator: Operator,
+    *,
+    cell: Cell | None = None,
+    object_name: str = "",
+) -> tuple[Demonstration, TeachingRecord]:
+    """Record one demonstration as the module docstring says. The hand stays
+    closed on the object when it returns (the caller lifts or opens it)."""
+    cell = cell or default_cell()
+    record = TeachingRecord()
+    arm.move_to(np.asarray(cell.arm.named("capture")))
+    scan = operator.scan(camera, cell)
+    record.cloud_points = int(scan.cloud.shape[0])
+    gripper.open(timeout=OPEN_TIMEOUT)
+    operator.set_rp_joints(gripper)
+    arm.set_hand(gripper.joint_state().h_c)  # the open hand the arm now carries
+    operator.place_hand(arm, gripper)
+    command = operator.motor_command(gripper)
+    record.verdict = gripper.grasp(command, timeout=GRIP_TIMEOUT)
+    record.rp_locked = dict(gripper.rp_locked)
+    state = gripper.joint_state()
+    h_w = arm.model.frame_pose(GRASP_FRAME, arm.q, state.h_c)
+    demo = Demonstration(
+        cloud=scan.cloud,
+        camera=scan.camera if scan.cameras is None else scan.cameras[0],
+        views=scan.views,
+        cameras=scan.cameras,
+        h_w=rigid(h_w),
+        h_c=state.h_c,
+        motor=command,
+        object_name=object_name,
+    )
+    return demo, record
+
+
+def rigid(t: FloatArray) -> FloatArray:
+    """Re-orthonormalise a pose computed in floating point (FK products drift ~1e-12)."""
+    out = np.array(t, dtype=float)
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = u @ vt
+    out[3] = (0, 0, 0, 1)
+    return out
+
+
+def _say(line: str) -> None:
+    print(line, flush=True)
+
+
+class ConsoleOperator:
+    """A person at the terminal: asked to set the RP joints and place the hand,
+    each confirmed with Enter (`ask`); the grip is `effort` and `travel` of each
+    tendon's limit (`execution.grip_command`)."""
+
+    def __init__(
+        self,
+        effort: float,
+        travel: float = 1.0,
+        rp_deg: tuple[float, float] | None = None,
+        ask: Callable[[str], str] = input,
+        say: Callable[[str], None] = _say,
+    ) -> None:
+        self.effort, self.travel, self.rp_deg = effort, travel, rp_deg
+        self.ask, self.say = ask, say
+
+    def scan(self, camera: DepthCamera | None, cell: Cell) -> Scan:
+        self._confirm("the object in the workspace, nothing else in view?")
+        scan = single_view(camera, cell)
+        self.say(f"rpgrip teach: {len(scan.cloud)} points of the object")
+        return scan
+
+    def set_rp_joints(self, gripper: Gripper) -> None:
+        want = "" if self.rp_deg is None else f" to {self.rp_deg[0]:g}, {self.rp_deg[1]:g} deg"
+        self._confirm(f"turn the RP joints{want} by hand")
+        rp = np.degrees(gripper.joint_state().h_c[:2])
+        self.say(f"rpgrip teach: RP joints read {rp[0]:.1f}, {rp[1]:.1f} deg")
+
+    def place_hand(self, arm: Arm, gripper: Gripper) -> None:
+        self._confirm("place the open hand round the object (hand-guide or jog the arm)")
+
+    def _confirm(self, what: str) -> None:
+        """Say what to do on its own line (a script reading the output sees it whole),
+        then wait for Enter."""
+        self.say(f"rpgrip teach: {what} [Enter]")
+        self.ask("")
+
+    def motor_command(self, gripper: Gripper) -> MotorCommand:
+        self.say(f"rpgrip teach: closing at effort {self.effort:g}, travel {self.travel:g}")
+        return grip_command(gripper, self.effort, self.travel)
+
+
+__all__ = [
+    "ConsoleOperator",
+    "Operator",
+    "Scan",
+    "TeachingRecord",
+    "rigid",
+    "single_view",
+    "teach",
+]
