@@ -207,6 +207,75 @@ def fit_from_tracker_poses(
     )
 
 
+def tracker_arrays(
+    data: dict[str, np.ndarray],
+) -> tuple[dict[tuple[int, int], np.ndarray], dict[tuple[int, int], np.ndarray]]:
+    """(tracked poses, nominal mounts) by (finger, link) from a recording."""
+    poses, mounts = {}, {}
+    for name, arr in data.items():
+        if name.startswith("tracker_f"):
+            f, k = (int(v) for v in name.removeprefix("tracker_f").split("_l"))
+            poses[(f, k)] = arr
+            mounts[(f, k)] = data.get(f"mount_f{f}_l{k}", np.eye(4))
+    return poses, mounts
+
+
+def fit_recording(
+    data: dict[str, np.ndarray], rows: np.ndarray | None = None, method: str = "chain"
+) -> TrackerFit:
+    """Eq. 2 on a tracker recording (optionally only `rows`), from the nominal model
+    and the trackers' nominal mounts (`mount_f<m>_l<k>`, `palm_tracker_mount`;
+    identity when absent): `rpgrip calibrate` on the cell, and the simulator's
+    calibration session.
+
+    "joint": every parameter at once against every tracker's pose in the palm
+    tracker's frame (`fit_from_tracker_poses` as it is). Eq. 1 cannot represent
+    joints 3, 4 in stalled grips, and in that fit their residuals pull the sensed
+    gains and offsets off (measured: j1/j2 6 deg median where the datasheet
+    gives 0.5). "chain" (default) follows the chain as eq. 2 is written, tracker
+    t against tracker t + 1: first the sensed channels from the palm and the
+    trackers on links 0-2 (which joints 3, 4 do not move), then joints 3 and 4
+    of every sample from the relative pose of the trackers on links 2-3 and 3-4,
+    and eq. 1's couplings by linear least squares on those."""
+    try:
+        counts, motor, palm = data["counts"], data["motor"], data["palm_tracker"]
+    except KeyError as exc:
+        raise FileFormatError(f"recording is missing {exc}") from None
+    poses, mounts = tracker_arrays(data)
+    sel = slice(None) if rows is None else rows
+    if method not in ("chain", "joint"):
+        raise CalibrationError(f"fit method {method!r}: use 'chain' or 'joint'")
+    use = poses if method == "joint" else {k: v for k, v in poses.items() if k[1] <= 2}
+    fit = fit_from_tracker_poses(
+        counts[sel], motor[sel], palm[sel], {k: v[sel] for k, v in use.items()},
+        nominal_palm_M_tracker=data.get("palm_tracker_mount"),
+        nominal_link_M_tracker={k: mounts[k] for k in use},
+    )  # fmt: skip
+    if method == "joint":
+        return fit
+    c, m = counts[sel], motor[sel]
+    h = fit.model.estimate(c, m)
+    coupling = fit.model.coupling.copy()
+    for n, (idx, finger, j1, j2) in enumerate(UNSENSED):
+        joint = (idx - 2) % 4 + 1  # 3 or 4
+        k0, k1 = (finger, joint - 1), (finger, joint)
+        if k0 not in poses or k1 not in poses:
+            raise CalibrationError(f"joint {joint} of finger {finger} needs trackers "
+                                   f"on links {joint - 1} and {joint}")  # fmt: skip
+        a = poses[k0][sel] @ np.linalg.inv(mounts[k0])
+        b = poses[k1][sel] @ np.linalg.inv(mounts[k1])
+        rel = np.linalg.inv(a) @ b  # link joint-1 -> link joint: rot_y(theta)
+        angle = np.arctan2(rel[:, 0, 2], rel[:, 0, 0])
+        a_mat = np.column_stack([m[:, finger], h[:, j1], h[:, j2], np.ones(len(m))])
+        if np.linalg.matrix_rank(a_mat) < 4:
+            raise CalibrationError(f"joint {idx}: readings do not vary enough to fit eq. 1")
+        coupling[n] = np.linalg.lstsq(a_mat, angle, rcond=None)[0]
+    model = SensorModel(gain=fit.model.gain, offset=fit.model.offset, coupling=coupling,
+                        gripper=fit.model.gripper)  # fmt: skip
+    return TrackerFit(model, fit.palm_M_palm_tracker, fit.link_M_tracker, fit.rms_position,
+                      fit.rms_rotation)  # fmt: skip
+
+
 def calibrate_file(data_path: str, out_path: str) -> list[str]:
     """`rpgrip calibrate`: fit from a recording (.npz) and save the model.
 
@@ -231,17 +300,13 @@ def calibrate_file(data_path: str, out_path: str) -> list[str]:
             f"max {np.degrees(err.max()):.2f} deg over {len(counts)} samples"
         ]
     else:
-        trackers = {}
-        for name, arr in arrays.items():
-            if name.startswith("tracker_f"):
-                finger, link = name.removeprefix("tracker_f").split("_l")
-                trackers[(int(finger), int(link))] = arr
         if "palm_tracker" not in arrays:
             raise FileFormatError(f"{data_path}: needs 'reference' or 'palm_tracker' + trackers")
-        fit = fit_from_tracker_poses(counts, motor, arrays["palm_tracker"], trackers)
+        trackers, _ = tracker_arrays(arrays)
+        fit = fit_recording(arrays)  # the chain fit, as the simulator's session uses
         model = fit.model
         lines = [
-            f"tracker fit over {len(counts)} samples, {len(trackers)} trackers: residual "
+            f"tracker chain fit over {len(counts)} samples, {len(trackers)} trackers: residual "
             f"{fit.rms_position * 1e3:.2f} mm, {np.degrees(fit.rms_rotation):.2f} deg rms"
         ]
     model.save(out_path)

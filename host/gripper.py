@@ -25,11 +25,12 @@ import numpy as np
 from rpgrip.host.dynamixel import DynamixelBus
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.errors import RpgripError
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.rp_lock import RPLock, rp_locks, tendon_tension
 from rpgrip.host.sensor_board import SensorBoard, SensorConfig
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec, rp_index
-from rpgrip.host.tendon_drive import DriveConfig, MotorCommand, TendonDrive, TendonState
+from rpgrip.host.tendon_drive import DriveConfig, TendonDrive, TendonState
 
 log = logging.getLogger(__name__)
 

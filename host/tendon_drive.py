@@ -32,6 +32,7 @@ from rpgrip.host.dynamixel.bus import TICK_WRAP_MS
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.errors import CommTimeout, DeviceNotConnected, RpgripError
 from rpgrip.host.files import FileFormatError, read_json, write_json_atomic
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC, SERVO_MODELS, GripperSpec
 
 FILE_KIND = "rpgrip.tendon_drive"
@@ -166,17 +167,6 @@ class TendonState:
     current_a: float  # positive while pulling
     timestamp: float  # host time.monotonic() of the status packet
     tick_ms: int = 0  # the servo's Realtime Tick (ms, wraps at TICK_WRAP_MS)
-
-
-@dataclass(frozen=True)
-class MotorCommand:
-    """What a grasp asks of each tendon: wind to a travel, pulling at most so hard.
-
-    This is the 'motor command' a demonstration records and a learned grasp replays.
-    """
-
-    travel_m: Mapping[int, float]
-    current_a: Mapping[int, float]
 
 
 class TendonDrive:

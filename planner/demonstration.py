@@ -24,8 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC, N_JOINTS
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.errors import PlannerError
 
 FloatArray = NDArray[np.float64]

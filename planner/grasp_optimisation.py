@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import (
     DEFAULT_SPEC,
     DEG,
@@ -52,7 +53,6 @@ from rpgrip.host.spec import (
     GripperSpec,
 )
 from rpgrip.host.spec import joint_limits as spec_joint_limits
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import GraspContactModels, learn_contact_models
 from rpgrip.planner.density import PoseDensityStack

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_JOINTS, N_RP, GripperSpec
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import (
     DEFAULT_DELTA,

@@ -15,11 +15,11 @@ while the gripper (a) closes freely at several efforts and travels and (b)
 closes on calibration objects clamped to the table under the hand (pinch and
 enveloping grips; primitives of 20-60 mm, none of the training or test
 objects), with the RP joints turned by hand to a few settings. Samples are
-taken during the motion and at the stall. `fit_recording` then fits eq. 2
-(`rpgrip.host.calibration.fit_from_tracker_poses`) and the model is saved as
-JSON. The recording also keeps the simulator's ground truth (`sim_true_h_c`,
-which a lab does not have and the fit never reads) so that `joint_errors` can
-say how good a model is.
+taken during the motion and at the stall. `rpgrip.host.calibration.fit_recording`
+(the chain fit `rpgrip calibrate` uses on the cell's recordings too) then fits
+eq. 2 and the model is saved as JSON. The recording also keeps the simulator's
+ground truth (`sim_true_h_c`, which a lab does not have and the fit never
+reads) so that `joint_errors` can say how good a model is.
 
 Why clamped objects: a calibration grip has to stall where it was put; a free
 block is pushed aside by the first finger and the grip is a different one each
@@ -40,10 +40,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.calibration import CalibrationError, TrackerFit, fit_from_tracker_poses
+from rpgrip.host.calibration import CalibrationError, TrackerFit, fit_recording
 from rpgrip.host.errors import RpgripError
 from rpgrip.host.files import FileFormatError
-from rpgrip.host.sensor_model import UNSENSED, SensorModel
+from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import (
     DEFAULT_SPEC,
     N_FINGERS,
@@ -364,7 +364,8 @@ def record_calibration(
     from rpgrip.host.gripper import Gripper
     from rpgrip.host.motion import Arm
     from rpgrip.sim.scenes import get_scene, scene_obstacles
-    from rpgrip.sim.simulator import HOST_BUS_LATENCY_MS, SimOptions, Simulator
+    from rpgrip.sim.devices.dynamixel_emulator import HOST_BUS_LATENCY_MS
+    from rpgrip.sim.simulator import SimOptions, Simulator
     from rpgrip.sim.tracker import Tracker
 
     plan = list(grips) if grips is not None else calibration_grips(
@@ -412,19 +413,6 @@ def load_recording(path: str | Path) -> dict[str, np.ndarray]:
         raise FileFormatError(f"{path}: not a readable .npz recording ({exc})") from exc
 
 
-def tracker_arrays(
-    data: dict[str, np.ndarray],
-) -> tuple[dict[tuple[int, int], np.ndarray], dict[tuple[int, int], np.ndarray]]:
-    """(tracked poses, nominal mounts) by (finger, link) from a recording."""
-    poses, mounts = {}, {}
-    for name, arr in data.items():
-        if name.startswith("tracker_f"):
-            f, k = (int(v) for v in name.removeprefix("tracker_f").split("_l"))
-            poses[(f, k)] = arr
-            mounts[(f, k)] = data.get(f"mount_f{f}_l{k}", np.eye(4))
-    return poses, mounts
-
-
 def spread_rows(rows: np.ndarray, at_most: int) -> np.ndarray:
     """At most `at_most` of `rows`, evenly spread (the fit's cost grows with N)."""
     rows = np.asarray(rows)
@@ -432,60 +420,6 @@ def spread_rows(rows: np.ndarray, at_most: int) -> np.ndarray:
         return rows
     out: np.ndarray = rows[np.linspace(0, len(rows) - 1, at_most).round().astype(int)]
     return out
-
-
-def fit_recording(
-    data: dict[str, np.ndarray], rows: np.ndarray | None = None, method: str = "chain"
-) -> TrackerFit:
-    """Eq. 2 on a recording (optionally only `rows`), from the nominal model and
-    the drawn tracker mounts.
-
-    "joint": every parameter at once against every tracker's pose in the palm
-    tracker's frame (`fit_from_tracker_poses` as it is). Eq. 1 cannot represent
-    joints 3, 4 in stalled grips, and in that fit their residuals pull the sensed
-    gains and offsets off (measured: j1/j2 6 deg median where the datasheet
-    gives 0.5). "chain" (default) follows the chain as eq. 2 is written, tracker
-    t against tracker t + 1: first the sensed channels from the palm and the
-    trackers on links 0-2 (which joints 3, 4 do not move), then joints 3 and 4
-    of every sample from the relative pose of the trackers on links 2-3 and 3-4,
-    and eq. 1's couplings by linear least squares on those."""
-    try:
-        counts, motor, palm = data["counts"], data["motor"], data["palm_tracker"]
-    except KeyError as exc:
-        raise FileFormatError(f"recording is missing {exc}") from None
-    poses, mounts = tracker_arrays(data)
-    sel = slice(None) if rows is None else rows
-    if method not in ("chain", "joint"):
-        raise CalibrationSessionError(f"fit method {method!r}: use 'chain' or 'joint'")
-    use = poses if method == "joint" else {k: v for k, v in poses.items() if k[1] <= 2}
-    fit = fit_from_tracker_poses(
-        counts[sel], motor[sel], palm[sel], {k: v[sel] for k, v in use.items()},
-        nominal_palm_M_tracker=data.get("palm_tracker_mount"),
-        nominal_link_M_tracker={k: mounts[k] for k in use},
-    )  # fmt: skip
-    if method == "joint":
-        return fit
-    c, m = counts[sel], motor[sel]
-    h = fit.model.estimate(c, m)
-    coupling = fit.model.coupling.copy()
-    for n, (idx, finger, j1, j2) in enumerate(UNSENSED):
-        joint = (idx - 2) % 4 + 1  # 3 or 4
-        k0, k1 = (finger, joint - 1), (finger, joint)
-        if k0 not in poses or k1 not in poses:
-            raise CalibrationSessionError(f"joint {joint} of finger {finger} needs trackers "
-                                          f"on links {joint - 1} and {joint}")  # fmt: skip
-        a = poses[k0][sel] @ np.linalg.inv(mounts[k0])
-        b = poses[k1][sel] @ np.linalg.inv(mounts[k1])
-        rel = np.linalg.inv(a) @ b  # link joint-1 -> link joint: rot_y(theta)
-        angle = np.arctan2(rel[:, 0, 2], rel[:, 0, 0])
-        a_mat = np.column_stack([m[:, finger], h[:, j1], h[:, j2], np.ones(len(m))])
-        if np.linalg.matrix_rank(a_mat) < 4:
-            raise CalibrationError(f"joint {idx}: readings do not vary enough to fit eq. 1")
-        coupling[n] = np.linalg.lstsq(a_mat, angle, rcond=None)[0]
-    model = SensorModel(gain=fit.model.gain, offset=fit.model.offset, coupling=coupling,
-                        gripper=fit.model.gripper)  # fmt: skip
-    return TrackerFit(model, fit.palm_M_palm_tracker, fit.link_M_tracker, fit.rms_position,
-                      fit.rms_rotation)  # fmt: skip
 
 
 JOINT_GROUPS: dict[str, list[int]] = {

@@ -15,19 +15,16 @@ import threading
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270, ticks_to_rad
+from rpgrip.host.dynamixel.control_table import TABLES_BY_NAME, ticks_to_rad
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.spec import DEFAULT_SPEC
 from rpgrip.host.tendon_drive import DriveConfig
-from rpgrip.sim.devices.dynamixel_emulator import DynamixelEmulator, EmulatedServo
+from rpgrip.sim.devices.dynamixel_emulator import (
+    HOST_BUS_LATENCY_MS,
+    DynamixelEmulator,
+    EmulatedServo,
+)
 from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant
-
-TABLES = {"XM430-W350": XM430_W350, "XM540-W270": XM540_W270}
-# The servo-bus answer latency a host should allow these emulated servos (written
-# to the endpoints file): a timeout, not a delay. No physics shares the process,
-# but on a loaded 2-core machine a process can go unscheduled for tens of ms
-# (80 ms seen at load 5), which no real servo does.
-HOST_BUS_LATENCY_MS = 50.0
 
 
 def gripper_bus(
@@ -54,7 +51,7 @@ def gripper_bus(
         )
         plant = plants[servo.servo_id]
         servos.append(
-            EmulatedServo(servo.servo_id, TABLES[servo.model], plant, tick_clock=tick_clock)
+            EmulatedServo(servo.servo_id, TABLES_BY_NAME[servo.model], plant, tick_clock=tick_clock)
         )
     return DynamixelEmulator(servos), plants
 

@@ -46,7 +46,7 @@ The model, per finger (parameters in `rpgrip.host.spec`):
   force latch_torque), <= unlock_tension releases it (hysteresis).
 - Inertias: pybullet computes link inertia from the collision shapes unless
   the URDF is loaded with URDF_USE_INERTIA_FROM_FILE; the constructor sets the
-  model's (`rpgrip.sim.models.urdf.link_inertials`) either way.
+  model's (`rpgrip.host.urdf.link_inertials`) either way.
 
 None of this is linear in the motor position, which is why the host's linear
 sensor model of joints 3 and 4 has a real error.
@@ -82,8 +82,8 @@ from rpgrip.host.spec import (
     rp_index,
 )
 from rpgrip.host.tendon_drive import DriveConfig
+from rpgrip.host.urdf import link_inertials
 from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant, PlantCommand, PlantState
-from rpgrip.sim.models.urdf import link_inertials
 
 
 # --- joint 2's cam ---------------------------------------------------------------

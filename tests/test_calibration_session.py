@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rpgrip.host.calibration import fit_recording
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.sim.calibration_session import (
     CALIBRATION_OBJECTS,
     HELD_OUT_OBJECTS,
     CalibrationGrip,
     CalibrationSessionError,
-    fit_recording,
     joint_errors,
     load_recording,
     record_calibration,

@@ -15,9 +15,10 @@ from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.errors import CommTimeout, HardwareError
 from rpgrip.host.files import FileFormatError
 from rpgrip.host.gripper import Gripper, RPNotLocked, UnsafeCommand
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import SENSOR_JOINTS
-from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, MotorCommand, ServoClockStalled
+from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, ServoClockStalled
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus
 

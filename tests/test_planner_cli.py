@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from planner_objects import CAMERA, ellipsoid_cloud, pose_error
 
-from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.enclosure import DEFAULT_CLEARANCE
 from rpgrip.planner.model import GraspModel

@@ -10,7 +10,7 @@ import pytest
 from planner_objects import CAMERA, ellipsoid_cloud, pose_error, transform_features
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.planner.demonstration import (
     Demonstration,
     DemonstrationError,

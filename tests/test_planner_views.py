@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rpgrip.host.tendon_drive import MotorCommand
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.planner.demonstration import Demonstration, DemonstrationError
 from rpgrip.planner.model import demonstration_features
 

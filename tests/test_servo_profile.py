@@ -9,8 +9,8 @@ from rpgrip.host.dynamixel import Register
 from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.gripper import Gripper
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.sensor_model import SensorModel
-from rpgrip.host.tendon_drive import MotorCommand
 from rpgrip.sim.devices.plant import FirstOrderPlant, PlantCommand
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus

@@ -15,14 +15,15 @@ from rpgrip.host.dynamixel import DynamixelBus
 from rpgrip.host.dynamixel.control_table import XM430_W350, XM540_W270
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.gripper import Gripper
+from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import DEFAULT_SPEC, SENSOR_JOINTS, flexion_index
-from rpgrip.host.tendon_drive import DriveConfig, MotorCommand, TendonDrive
+from rpgrip.host.tendon_drive import DriveConfig, TendonDrive
+from rpgrip.host.urdf import write_gripper_urdf
 from rpgrip.sim.devices.dynamixel_emulator import DynamixelEmulator, EmulatedServo
 from rpgrip.sim.devices.plant import ServoPlant
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.gripper_physics import GripperPhysics, PybulletTendonPlant
-from rpgrip.sim.models import write_gripper_urdf
 from rpgrip.sim.sensors import JointSensors, SensorErrors
 from rpgrip.sim.simulator import HOST_BUS_LATENCY_MS
 

@@ -433,6 +433,8 @@ XM540_W270 = XM430_W350.with_overrides(
 
 MODELS: Mapping[int, ControlTable] = {t.model_number: t for t in (XM430_W350, XM540_W270)}
 """Known tables by model number (what Ping answers)."""
+TABLES_BY_NAME: Mapping[str, ControlTable] = {t.model_name: t for t in MODELS.values()}
+"""The same by model name (`ServoSpec.model` in host/spec.py)."""
 
 
 def table_for_model(model_number: int) -> ControlTable:
@@ -447,6 +449,7 @@ def table_for_model(model_number: int) -> ControlTable:
 __all__ = [
     "MODELS",
     "RAD_PER_TICK",
+    "TABLES_BY_NAME",
     "TICKS_PER_TURN",
     "XM430_W350",
     "XM540_W270",

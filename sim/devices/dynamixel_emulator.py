@@ -95,6 +95,14 @@ from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant, PlantCommand, Serv
 from rpgrip.sim.devices.pty_port import PtyPort
 
 _log = logging.getLogger(__name__)
+# The servo-bus answer latency a host should allow these emulated servos
+# (`Gripper`'s bus_latency_ms; `rpgrip emulate` and `rpgrip sim` write it to the
+# endpoints file): a timeout, not a delay. The emulated bus shares the cores
+# with the physics, the planner and other trials, and a loaded 2-core machine
+# can leave its thread unscheduled for tens of ms (80 ms seen at load 5), which
+# no real servo does.
+HOST_BUS_LATENCY_MS = 50.0
+
 _CLEAR_MULTI_TURN = bytes((0x01, 0x44, 0x58, 0x4C, 0x22))
 
 
