@@ -21,6 +21,8 @@ where the simulator places objects. What the file holds:
 - `workspace`: the crop box of the cloud (`box_min`, `box_max`) and the region
   objects are placed in (`centre`, `half_size`).
 
+Units: metres and radians (`fov_deg` in degrees); quaternions are (x, y, z, w).
+A key the file format does not have is an error, named with its dotted path.
 Shapes: "box" (x, y, z) full extents, "cylinder" (radius, length) along its
 local z, "sphere" (radius,). Poses are `Pose` (position, quaternion x y z w),
 with `.matrix` for a 4x4 aMb. The simulator reads the same file
@@ -30,6 +32,7 @@ world are built from the same numbers.
 
 from __future__ import annotations
 
+import difflib
 import functools
 import json
 import math
@@ -314,7 +317,7 @@ class Cell:
     def from_dict(cls, data: object, source: str = "cell") -> Cell:
         """Validate a parsed cell file; CellError names the bad field."""
         r = _Reader(source)
-        d = r.mapping(data, "")
+        d = r.mapping(data, "", ("kind", "version", "name", *_SECTIONS))
         kind = d.get("kind")
         if kind != CELL_KIND:
             raise CellError(
@@ -326,19 +329,20 @@ class Cell:
                 f"version {CELL_VERSION}",
                 "version",
             )
-        sup = r.mapping(r.get(d, "support", ""), "support")
+        sup = r.mapping(r.get(d, "support", ""), "support", ("top_z", "size"))
         support = Support(
             r.number(r.get(sup, "top_z", "support"), "support.top_z"),
             r.vec3(r.get(sup, "size", "support"), "support.size", positive=True),
         )
-        fix = r.mapping(r.get(d, "fixture", ""), "fixture")
+        fix = r.mapping(r.get(d, "fixture", ""), "fixture", ("position", "radius", "height"))
         fixture = Fixture(
             r.vec2(r.get(fix, "position", "fixture"), "fixture.position"),
             r.number(r.get(fix, "radius", "fixture"), "fixture.radius", positive=True),
             r.number(r.get(fix, "height", "fixture"), "fixture.height", positive=True),
         )
-        cam = r.mapping(r.get(d, "camera", ""), "camera")
-        intr = r.mapping(r.get(cam, "intrinsics", "camera"), "camera.intrinsics")
+        cam = r.mapping(r.get(d, "camera", ""), "camera", ("intrinsics", "extrinsics"))
+        intr = r.mapping(r.get(cam, "intrinsics", "camera"), "camera.intrinsics",
+                         ("width", "height", "fov_deg", "near", "far"))  # fmt: skip
         intrinsics = CameraIntrinsics(
             r.integer(r.get(intr, "width", "camera.intrinsics"), "camera.intrinsics.width"),
             r.integer(r.get(intr, "height", "camera.intrinsics"), "camera.intrinsics.height"),
@@ -361,7 +365,7 @@ class Cell:
             )
         if not intrinsics.near < intrinsics.far:
             r.fail("camera.intrinsics.far", "must be beyond near")
-        ext = r.mapping(r.get(cam, "extrinsics", "camera"), "camera.extrinsics")
+        ext = r.mapping(r.get(cam, "extrinsics", "camera"), "camera.extrinsics", ("eye", "target"))
         eye = r.vec3(r.get(ext, "eye", "camera.extrinsics"), "camera.extrinsics.eye")
         target = r.vec3(r.get(ext, "target", "camera.extrinsics"), "camera.extrinsics.target")
         camera = CameraMount(intrinsics, eye, target)
@@ -369,14 +373,15 @@ class Cell:
             camera.pose  # noqa: B018 - validates eye, target
         except ValueError as e:
             r.fail("camera.extrinsics", str(e))
-        arm = r.mapping(r.get(d, "arm", ""), "arm")
+        arm = r.mapping(r.get(d, "arm", ""), "arm", ("base_pose", "named_poses"))
         base = r.pose(r.get(arm, "base_pose", "arm"), "arm.base_pose")
         named = r.mapping(r.get(arm, "named_poses", "arm"), "arm.named_poses")
         poses = {str(k): r.vector(v, f"arm.named_poses.{k}", 7) for k, v in named.items()}
         for required in ("capture", "home"):
             if required not in poses:
                 r.fail(f"arm.named_poses.{required}", "is missing (7 joint angles, rad)")
-        ws = r.mapping(r.get(d, "workspace", ""), "workspace")
+        ws = r.mapping(r.get(d, "workspace", ""), "workspace",
+                       ("box_min", "box_max", "centre", "half_size"))  # fmt: skip
         workspace = Workspace(
             r.vec3(r.get(ws, "box_min", "workspace"), "workspace.box_min"),
             r.vec3(r.get(ws, "box_max", "workspace"), "workspace.box_max"),
@@ -394,12 +399,6 @@ class Cell:
                 r.fail(f"obstacles.{g}", f"must be a list of obstacles, got {type(items).__name__}")
             groups[str(g)] = tuple(
                 r.obstacle(o, f"obstacles.{g}[{i}]") for i, o in enumerate(items)
-            )
-        unknown = sorted(set(d) - {"kind", "version", "name", *_SECTIONS})
-        if unknown:
-            r.fail(
-                unknown[0],
-                f"is not a cell field (fields: {', '.join(_SECTIONS)})",
             )
         name = d.get("name", Path(source).stem)
         return cls(
@@ -438,9 +437,19 @@ class _Reader:
             self.fail(f"{where}.{key}" if where else key, "is missing")
         return d[key]
 
-    def mapping(self, v: Any, name: str) -> dict[str, Any]:
+    def mapping(self, v: Any, name: str, keys: Sequence[str] | None = None) -> dict[str, Any]:
+        """A JSON object; with `keys`, one that holds no other key (a misspelt
+        optional key would otherwise be dropped without a word)."""
         if not isinstance(v, dict):
             self.fail(name, f"must be a JSON object, got {type(v).__name__}")
+        if keys is not None:
+            for k in v:
+                if k not in keys:
+                    close = difflib.get_close_matches(str(k), keys, n=1)
+                    hint = f" (did you mean {close[0]!r}?)" if close else ""
+                    where = f"{name}.{k}" if name else str(k)
+                    self.fail(where, f"is not a field here{hint}; the fields are "
+                              f"{', '.join(keys)}")  # fmt: skip
         return v
 
     def number(self, v: Any, name: str, positive: bool = False) -> float:
@@ -469,7 +478,7 @@ class _Reader:
         return (a[0], a[1], a[2])
 
     def pose(self, v: Any, name: str) -> Pose:
-        d = self.mapping(v, name)
+        d = self.mapping(v, name, ("position", "quaternion"))
         pos = self.vec3(self.get(d, "position", name), f"{name}.position")
         q = self.vector(d.get("quaternion", [0.0, 0.0, 0.0, 1.0]), f"{name}.quaternion", 4)
         if not 0.99 < float(np.linalg.norm(q)) < 1.01:
@@ -477,7 +486,7 @@ class _Reader:
         return Pose(pos, (q[0], q[1], q[2], q[3]))  # as given: the file is exact
 
     def obstacle(self, v: Any, name: str) -> Obstacle:
-        d = self.mapping(v, name)
+        d = self.mapping(v, name, ("name", "shape", "size", "pose"))
         shape = self.get(d, "shape", name)
         if shape not in SHAPES:
             self.fail(f"{name}.shape", f"must be one of {', '.join(SHAPES)}, got {shape!r}")

@@ -21,11 +21,14 @@ class FileFormatError(RpgripError):
 
 def _write_atomic(path: str | Path, mode: str, write: Callable[[IO[Any]], None]) -> Path:
     """Run `write` on a temporary file next to `path`, fsync, then rename it over
-    `path`: a crash mid-write leaves the old file intact, never a half-written one."""
+    `path`: a crash mid-write leaves the old file intact, never a half-written one.
+    The file gets the permissions the umask gives a new file (mkstemp's are 0600,
+    which a lab's other accounts could not read)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, mode) as f:
             write(f)
             f.flush()
@@ -35,6 +38,12 @@ def _write_atomic(path: str | Path, mode: str, write: Callable[[IO[Any]], None])
         Path(tmp).unlink(missing_ok=True)
         raise
     return out
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:

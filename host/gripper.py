@@ -205,6 +205,14 @@ class Gripper:
         self.tendons()  # refresh the lock state at the final tension
         return verdict
 
+    def settled_verdict(self, timeout: float = 3.0) -> dict[int, str]:
+        """The tendons' verdicts under the last command once they are quiet again
+        (finger -> 'reached' | 'stalled'): after a lift, a finger that was stalled
+        on the object and now reached its goal has lost it."""
+        verdict = self.drive.wait_settled(timeout)
+        self.tendons()
+        return verdict
+
     def close(self, effort: float = 0.5, timeout: float | None = None) -> dict[int, str]:
         """Close all fingers fully, pulling at `effort` (0..1) of each tendon's limit;
         fingers that meet the object stall on it."""

@@ -124,9 +124,13 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
     result = attempt.to_dict()
     print_and_write_json(args.json, result)
     what = f"{attempt.grasp_name} (rank {attempt.rank})" if attempt.rank is not None else "-"
-    print(f"grasp {what}: " + ("lifted" if attempt.lifted else f"{attempt.reason}: "
-          f"{attempt.message}"))  # fmt: skip
-    return 0 if attempt.lifted else 1
+    if not attempt.lifted:
+        print(f"grasp {what}: {attempt.reason}: {attempt.message}")
+    elif attempt.holding:
+        print(f"grasp {what}: lifted; fingers {attempt.held_by} still hold something")
+    else:
+        print(f"grasp {what}: lifted, but the fingers wound on through: nothing is held")
+    return 0 if attempt.holding else 1
 
 
 def _cmd_teach(args: argparse.Namespace) -> int:
@@ -142,9 +146,14 @@ def _cmd_teach(args: argparse.Namespace) -> int:
     with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
         demo, record = teach(cell.arm, cell.gripper, cell.camera, operator, cell=cell.cell,
                              object_name=args.object)  # fmt: skip
-        out = demo.save(args.out)
         if not args.keep_closed:
             cell.gripper.open()
+    if len(record.touching) < 2:
+        print(f"rpgrip teach: the hand closed on nothing (fingers {record.verdict}: only "
+              f"{record.touching or 'none'} stalled on something); {args.out} not written: "
+              "place the open hand round the object and teach again")  # fmt: skip
+        return 1
+    out = demo.save(args.out)
     locked = all(record.rp_locked.values())
     print(f"demonstration written to {out}: {record.cloud_points} cloud points, fingers "
           f"{record.verdict}, RP latches {'locked' if locked else record.rp_locked}")  # fmt: skip

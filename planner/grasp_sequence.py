@@ -52,6 +52,10 @@ from rpgrip.planner.reconfiguration_plan import ReconfigurationError
 FloatArray = NDArray[np.float64]
 
 RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfiguration
+# Fingers still stalled on something after the lift for the hand to say it holds
+# the object: two opposed contacts at least (a finger that lost the object winds
+# on to its goal).
+MIN_HOLDING_FINGERS = 2
 STAGES = ("capture", "plan", "choose", "reconfigure", "approach_grip", "lift_hold")
 
 
@@ -83,10 +87,16 @@ class GraspObserver:
 @dataclass
 class GraspAttempt:
     """What one `grasp_object` call did. `lifted`: the sequence ran to the end
-    (the grip settled, the latches held, the arm lifted); whether the object
-    came up with the hand is for the caller's eyes (or a simulator's truth)."""
+    (the grip settled, the latches held, the arm lifted). `holding`: the hand's
+    own verdict after the lift, from its tendons alone: at least
+    MIN_HOLDING_FINGERS fingers (`held_by`) still stalled on something rather
+    than wound on to their goal. It is what the SDK can tell without eyes; a
+    camera, a person or the simulator's truth has the last word (the benchmark
+    reports how often the two agree)."""
 
     lifted: bool = False
+    holding: bool = False
+    held_by: list[int] = field(default_factory=list)
     reason: str = ""  # the failed stage's reason; "" when lifted
     message: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
@@ -207,6 +217,9 @@ def grasp_object(
         with _timed(att.seconds, "lift_hold"), lifted(arm, gripper):
             att.lifted = True
             obs.holding(att)
+            after = gripper.settled_verdict()
+            att.held_by = sorted(f for f, v in after.items() if v == "stalled")
+            att.holding = len(att.held_by) >= MIN_HOLDING_FINGERS
     except NoFeasibleGraspError as exc:
         att.reason, att.message = "no feasible grasp", str(exc)
     except GraspExecutionError as exc:

@@ -40,11 +40,20 @@ from rpgrip.host.motion import Arm
 from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import GRASP_FRAME
 from rpgrip.planner.demonstration import Demonstration
+from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.execution import capture_object_cloud, grip_command
 
 FloatArray = NDArray[np.float64]
 
 GRIP_TIMEOUT = 6.0  # s of the servos' clock for the taught grip to settle
+RP_TOLERANCE_DEG = 5.0  # how close the RP joints an operator turned must read to what was asked
+RP_TRIES = 3
+
+
+class TeachingError(PlannerError):
+    """A demonstration cannot be taught as given (RP joints not where asked)."""
+
+
 OPEN_TIMEOUT = 5.0
 
 
@@ -84,9 +93,14 @@ def single_view(camera: DepthCamera | None, cell: Cell) -> Scan:
 class TeachingRecord:
     """How the taught grip went: each finger's verdict and each RP latch."""
 
-    verdict: dict[int, str] = field(default_factory=dict)
+    verdict: dict[int, str] = field(default_factory=dict)  # finger -> reached | stalled
     rp_locked: dict[int, bool] = field(default_factory=dict)
     cloud_points: int = 0
+
+    @property
+    def touching(self) -> list[int]:
+        """The fingers that stalled on something: none, and the hand closed on air."""
+        return sorted(f for f, v in self.verdict.items() if v == "stalled")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -167,9 +181,15 @@ class ConsoleOperator:
 
     def set_rp_joints(self, gripper: Gripper) -> None:
         want = "" if self.rp_deg is None else f" to {self.rp_deg[0]:g}, {self.rp_deg[1]:g} deg"
-        self._confirm(f"turn the RP joints{want} by hand")
-        rp = np.degrees(gripper.joint_state().h_c[:2])
-        self.say(f"rpgrip teach: RP joints read {rp[0]:.1f}, {rp[1]:.1f} deg")
+        for _ in range(RP_TRIES):
+            self._confirm(f"turn the RP joints{want} by hand")
+            rp = np.degrees(gripper.joint_state().h_c[:2])
+            self.say(f"rpgrip teach: RP joints read {rp[0]:.1f}, {rp[1]:.1f} deg")
+            if self.rp_deg is None or np.abs(rp - self.rp_deg).max() <= RP_TOLERANCE_DEG:
+                return
+            self.say(f"rpgrip teach: that is more than {RP_TOLERANCE_DEG:g} deg off{want}")
+        raise TeachingError(f"the RP joints read {rp[0]:.1f}, {rp[1]:.1f} deg, not{want} "
+                            f"after {RP_TRIES} tries")  # fmt: skip
 
     def place_hand(self, arm: Arm, gripper: Gripper) -> None:
         self._confirm("place the open hand round the object (hand-guide or jog the arm)")
@@ -189,6 +209,7 @@ __all__ = [
     "ConsoleOperator",
     "Operator",
     "Scan",
+    "TeachingError",
     "TeachingRecord",
     "rigid",
     "single_view",

@@ -363,8 +363,8 @@ def record_calibration(
     from rpgrip.host.arm_driver import SimArmDriver
     from rpgrip.host.gripper import Gripper
     from rpgrip.host.motion import Arm
-    from rpgrip.sim.scenes import get_scene, scene_obstacles
     from rpgrip.sim.devices.dynamixel_emulator import HOST_BUS_LATENCY_MS
+    from rpgrip.sim.scenes import get_scene, scene_obstacles
     from rpgrip.sim.simulator import SimOptions, Simulator
     from rpgrip.sim.tracker import Tracker
 

@@ -250,7 +250,9 @@ def _add_device_commands(sub: Any, bench_sub: Any) -> None:
     """sim, emulate, and the benchmarks that run against emulated devices."""
     sim = sub.add_parser("sim", help="the pybullet work cell behind the device endpoints")
     sim.add_argument("--endpoints", help="JSON file for sensor_port, servo_port, arm_endpoint")
-    sim.add_argument("--scene", default="workcell", help="scene name (rpgrip.sim.scenes)")
+    sim.add_argument("--scene", default="workcell",
+                     help="workcell (default), grasp, train, clutter, table, ... "
+                     "(rpgrip.sim.scenes; a name it does not know lists them all)")  # fmt: skip
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--gui", action="store_true", help="open the pybullet GUI")
     sim.add_argument("--firmware", action="store_true", help="the real firmware in simavr")

@@ -141,6 +141,8 @@ class TrialResult:
     rp_target_deg: list[float] = field(default_factory=list)
     rp_before_deg: list[float] = field(default_factory=list)
     reconfigured: bool = False
+    # The hand's own verdict after the lift (`GraspAttempt.holding`), beside the truth.
+    sdk_holding: bool | None = None
     raised_mm: float = 0.0  # the grasp raised to clear the table with the open hand
     lifted_cm: float = 0.0
     pushed_on_approach_cm: float = 0.0  # before the lift: the line in and the grip
@@ -303,6 +305,7 @@ def _copy_attempt(attempt: GraspAttempt, res: TrialResult) -> None:
     res.clearance_mm, res.raised_mm = attempt.clearance_mm, attempt.raised_mm
     res.rp_target_deg, res.rp_before_deg = attempt.rp_target_deg, attempt.rp_before_deg
     res.reconfigured = attempt.reconfigured
+    res.sdk_holding = attempt.holding if attempt.lifted else None
 
 
 @dataclass(frozen=True)
@@ -765,6 +768,10 @@ def summarise(
             for k, v in r.get("seconds", {}).items():
                 stages.setdefault(k, []).append(float(v))
         rtfs = [float(r["achieved_rtf"]) for r in rs if r.get("achieved_rtf")]
+        # The hand's own verdict after the lift (what `rpgrip grasp` reports on a
+        # cell) against the truth, over the trials that lifted.
+        judged = [r for r in rs if r.get("sdk_holding") is not None]
+        agree = sum(bool(r["sdk_holding"]) == bool(r["success"]) for r in judged)
         out[m] = {
             "trials": len(rs),
             "successes": ok,
@@ -773,6 +780,7 @@ def summarise(
             "per_grasp": per_grasp,
             "failures": dict(Counter(r["reason"] for r in rs if not r["success"])),
             "reconfigured": sum(bool(r.get("reconfigured")) for r in rs),
+            "sdk_holding_agrees": f"{agree}/{len(judged)}",
             "median_seconds": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
             "total_seconds": {k: round(float(np.sum(v)), 1) for k, v in stages.items()},
             "median_achieved_rtf": round(float(np.median(rtfs)), 2) if rtfs else None,
@@ -894,6 +902,10 @@ def format_table(summary: dict[str, Any], grasp_names: Sequence[str]) -> str:
     for m in models:
         if summary[m].get("success_over_ceiling") is not None:
             lines.append(f"{m} success / the hand's ceiling: {summary[m]['success_over_ceiling']}")
+    for m in models:
+        if summary[m].get("sdk_holding_agrees"):
+            lines.append(f"{m}: the hand's own holding verdict agrees with the truth in "
+                         f"{summary[m]['sdk_holding_agrees']} lifted trials")  # fmt: skip
     for m in models:
         fails = summary[m]["failures"]
         if fails:

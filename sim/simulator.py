@@ -423,8 +423,12 @@ def run_sim(options: SimOptions, endpoints_path: str) -> int:
         camera = f", camera on {ends.camera_endpoint}" if ends.camera_endpoint else ""
         print(f"arm on {ends.arm_endpoint}{camera}; endpoints in {endpoints_path}", flush=True)
         assert sim.loop is not None
-        while sim.loop.running and not stop.wait(0.5):
-            pass
+        try:
+            while sim.loop.running and not stop.wait(0.5):
+                pass
+        finally:
+            # Its endpoints die with the simulator: leave no file pointing at them.
+            Path(endpoints_path).unlink(missing_ok=True)
         if sim.loop.error is not None:
             print(f"physics loop failed: {sim.loop.error!r}", flush=True)
             return 1

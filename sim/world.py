@@ -5,8 +5,9 @@
         robot = world.add_robot("build/urdf/arm_gripper.urdf")   # the robot's owner
         world.obstacles()   # [(name, shape, size, pose), ...] for the motion planner
 
-The frame and the layout of the cell are in `rpgrip.sim.scenes` (table top at
-z = 0, the arm base at `ARM_BASE_POSE`). This module loads no robot: whoever
+The frame and the layout of the cell are the cell file's (`rpgrip.host.cell`;
+`World(cell=...)`, default the shipped cell); the scenes, which of its bodies
+and objects a world holds, are `rpgrip.sim.scenes`. This module loads no robot: whoever
 owns the arm/gripper URDF calls `add_robot` (or loads it into `world.client`).
 
 A `World` owns a pybullet client that it connects (DIRECT unless `gui`) and
