@@ -14,6 +14,7 @@ from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.features import SurfaceFeatures, compute_features
 from rpgrip.planner.hand import HandModel
 from rpgrip.planner.kinaesthetic import (
+    KEEP_MASS_SHARE,
     KinaestheticError,
     KinaestheticResult,
     Neighbourhood,
@@ -55,8 +56,10 @@ def away(features: SurfaceFeatures, hand: HandModel) -> KinaestheticResult:
 
 @pytest.fixture(scope="module")
 def sunk(features: SurfaceFeatures, hand: HandModel) -> KinaestheticResult:
-    """Demonstration 3 mm into the object."""
-    return optimise_demonstration(features, _shifted(-0.003), np.zeros(14), hand, seed=3, **FAST)
+    """Demonstration 3 mm into the object, allowed to give up a fifth of its contact
+    mass to come out (coming out of this one costs 14 %)."""
+    return optimise_demonstration(features, _shifted(-0.003), np.zeros(14), hand, seed=3,
+                                  keep_mass=0.8, **FAST)  # fmt: skip
 
 
 def test_away_demo_gains_contact_without_collision(away: KinaestheticResult) -> None:
@@ -71,6 +74,20 @@ def test_penetrating_demo_gets_its_collision_reduced(sunk: KinaestheticResult) -
     assert sunk.total_collision_before > 1.0
     assert sunk.total_collision_after < 0.1 * sunk.total_collision_before
     assert sunk.mass_after > 0.2  # still in contact, not pushed away
+
+
+def test_the_correction_never_costs_contact(
+    features: SurfaceFeatures, hand: HandModel, sunk: KinaestheticResult
+) -> None:
+    """keep_mass: the result keeps that share of the demonstration's contact mass
+    (all of it, the default: the sunk demonstration stays in; 0.8 lets it out)."""
+    assert sunk.mass_after >= 0.8 * sunk.mass_before
+    whole = optimise_demonstration(features, _shifted(-0.003), np.zeros(14), hand, seed=3,
+                                   **FAST)  # fmt: skip
+    assert KEEP_MASS_SHARE == 1.0 and whole.mass_after >= whole.mass_before
+    assert whole.total_collision_after > sunk.total_collision_after  # it had to stay in
+    with pytest.raises(KinaestheticError, match="share"):
+        optimise_demonstration(features, np.eye(4), np.zeros(14), hand, keep_mass=1.5)
 
 
 def test_result_inside_neighbourhood_and_limits(
