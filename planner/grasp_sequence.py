@@ -52,10 +52,13 @@ from rpgrip.planner.reconfiguration_plan import ReconfigurationError
 FloatArray = NDArray[np.float64]
 
 RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfiguration
-# Fingers still stalled on something after the lift for the hand to say it holds
-# the object: two opposed contacts at least (a finger that lost the object winds
-# on to its goal).
+# The hand's own verdict after the lift: a finger holds if it stalled in the grip
+# and has not wound on since by SLIP_RAD of its servo (a finger that loses the
+# object closes on); the object is held by MIN_HOLDING_FINGERS such fingers at
+# least (two opposed contacts). A stall alone says nothing: a finger closing on
+# nothing stalls too, at its joint limits.
 MIN_HOLDING_FINGERS = 2
+SLIP_RAD = 0.25
 STAGES = ("capture", "plan", "choose", "reconfigure", "approach_grip", "lift_hold")
 
 
@@ -89,14 +92,15 @@ class GraspAttempt:
     """What one `grasp_object` call did. `lifted`: the sequence ran to the end
     (the grip settled, the latches held, the arm lifted). `holding`: the hand's
     own verdict after the lift, from its tendons alone: at least
-    MIN_HOLDING_FINGERS fingers (`held_by`) still stalled on something rather
-    than wound on to their goal. It is what the SDK can tell without eyes; a
+    MIN_HOLDING_FINGERS fingers (`held_by`) that stalled in the grip and have
+    not wound on since (see SLIP_RAD). It is what the SDK can tell without eyes; a
     camera, a person or the simulator's truth has the last word (the benchmark
     reports how often the two agree)."""
 
     lifted: bool = False
     holding: bool = False
     held_by: list[int] = field(default_factory=list)
+    wound_on_deg: dict[int, float] = field(default_factory=dict)  # servo, grip to after lift
     reason: str = ""  # the failed stage's reason; "" when lifted
     message: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
@@ -127,6 +131,7 @@ class GraspAttempt:
         for k in ("cloud", "ranked", "reach"):
             out.pop(k)
         out["verdict"] = {str(k): v for k, v in self.verdict.items()}
+        out["wound_on_deg"] = {str(k): v for k, v in self.wound_on_deg.items()}
         return out
 
 
@@ -213,12 +218,19 @@ def grasp_object(
             approach_open(arm, att.reach.pose, chosen.h_c)
             obs.at_grasp(att)
             att.verdict = grip(gripper, chosen.motor)
+        gripped_at = {f: t.motor_rad for f, t in gripper.tendons().items()}
         obs.gripped(att)
         with _timed(att.seconds, "lift_hold"), lifted(arm, gripper):
             att.lifted = True
             obs.holding(att)
-            after = gripper.settled_verdict()
-            att.held_by = sorted(f for f, v in after.items() if v == "stalled")
+            gripper.settled_verdict()
+            now = gripper.tendons()
+            att.wound_on_deg = {f: round(float(np.degrees(now[f].motor_rad - gripped_at[f])), 1)
+                                for f in gripped_at}  # fmt: skip
+            att.held_by = sorted(
+                f for f, v in att.verdict.items()
+                if v == "stalled" and att.wound_on_deg[f] < np.degrees(SLIP_RAD)
+            )  # fmt: skip
             att.holding = len(att.held_by) >= MIN_HOLDING_FINGERS
     except NoFeasibleGraspError as exc:
         att.reason, att.message = "no feasible grasp", str(exc)
