@@ -32,6 +32,7 @@ from rpgrip.host.camera import CloudCapture, DepthCamera
 from rpgrip.host.cell import Cell, default_cell
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm, ExecutionFailed, PlanningFailed
+from rpgrip.host.tendon_drive import MotionTimeout, ServoClockStalled
 from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.execution import (
     GraspExecutionError,
@@ -223,7 +224,12 @@ def grasp_object(
         with _timed(att.seconds, "lift_hold"), lifted(arm, gripper):
             att.lifted = True
             obs.holding(att)
-            gripper.settled_verdict()
+            try:
+                gripper.settled_verdict()
+            except ServoClockStalled:
+                raise  # a device fault, not an outcome
+            except MotionTimeout:
+                pass  # still winding on: losing it (wound_on_deg says how far)
             now = gripper.tendons()
             att.wound_on_deg = {f: round(float(np.degrees(now[f].motor_rad - gripped_at[f])), 1)
                                 for f in gripped_at}  # fmt: skip
