@@ -99,7 +99,7 @@ class TeachingRecord:
 
     @property
     def touching(self) -> list[int]:
-        """The fingers that stalled on something: none, and the hand closed on air."""
+        """The fingers that stalled on something (empty: the hand closed on air)."""
         return sorted(f for f, v in self.verdict.items() if v == "stalled")
 
     def to_dict(self) -> dict[str, Any]:
