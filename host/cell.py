@@ -45,7 +45,7 @@ from typing import Any, NamedTuple, NoReturn
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.files import FileFormatError, write_json_atomic
+from rpgrip.host.files import FileFormatError, load_json_file, write_json_atomic
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -176,7 +176,7 @@ class CameraIntrinsics:
 
     @property
     def fy(self) -> float:
-        return self.height / 2.0 / math.tan(math.radians(self.fov_deg) / 2.0)
+        return self.height / 2.0 / math.tan(self.fov_deg * (math.pi / 180.0) / 2.0)
 
     @property
     def fx(self) -> float:
@@ -407,16 +407,8 @@ class Cell:
 
     @classmethod
     def load(cls, path: str | Path) -> Cell:
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise CellError(
-                f"{p}: no such cell file (write one: `rpgrip cell --out {p}` gives the default)"
-            ) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CellError(f"{p}: not a readable JSON file ({exc})") from exc
-        return cls.from_dict(data, source=str(p))
+        missing = f"no such cell file (write one: `rpgrip cell --out {path}` gives the default)"
+        return cls.from_dict(load_json_file(path, CellError, missing), source=str(path))
 
     def save(self, path: str | Path) -> Path:
         """Write atomically: a reader never sees a half-written file."""

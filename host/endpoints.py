@@ -18,7 +18,7 @@ Fields:
 - `sensor_port`, `servo_port`: serial port paths (a pty of the simulator, a USB adapter).
 - `arm_endpoint`: the arm driver's endpoint; absent without an arm. `arm_kind`
   picks the driver (`rpgrip.host.arm_driver.open_arm_driver`): "socket" (the
-  default) is the arm wire protocol of `rpgrip.sim.arm_server`'s docstring,
+  default) is the arm wire protocol of `rpgrip.host.arm_driver`'s docstring,
   which `rpgrip sim` serves and a real arm's bridge process can serve too.
 - `camera_kind`: "sim" (the simulator's camera at `camera_endpoint`) or
   "realsense" (`camera_endpoint`: its serial number, or absent for the only
@@ -33,13 +33,12 @@ Fields:
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rpgrip.host.files import FileFormatError, write_json_atomic
+from rpgrip.host.files import FileFormatError, load_json_file, write_json_atomic
 
 
 class EndpointsError(FileFormatError):
@@ -136,16 +135,8 @@ class Endpoints:
 
     @classmethod
     def load(cls, path: str | Path) -> Endpoints:
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise EndpointsError(
-                f"{p}: no such endpoints file (does `rpgrip sim --endpoints {p}` run?)"
-            ) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise EndpointsError(f"{p}: not a readable JSON file ({exc})") from exc
-        return cls.from_dict(data, source=str(p))
+        missing = f"no such endpoints file (does `rpgrip sim --endpoints {path}` run?)"
+        return cls.from_dict(load_json_file(path, EndpointsError, missing), source=str(path))
 
     def save(self, path: str | Path) -> Path:
         """Write atomically: a reader never sees a half-written file."""

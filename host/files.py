@@ -63,15 +63,24 @@ def print_and_write_json(path: str | Path | None, result: dict[str, Any]) -> Non
         write_json_atomic(path, result)
 
 
+def load_json_file(
+    path: str | Path, error: type[FileFormatError] = FileFormatError, missing: str = "no such file"
+) -> Any:
+    """A JSON file's content; `error` (a FileFormatError) for a missing file (with
+    `missing` as the message) or one that is not readable JSON."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise error(f"{p}: {missing}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(f"{p}: not a readable JSON file ({exc})") from exc
+
+
 def read_json(path: str | Path, kind: str, version: int) -> dict[str, Any]:
     """Read a JSON file written for `kind` at `version`, or raise FileFormatError."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileFormatError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FileFormatError(f"{p}: not a readable JSON file ({exc})") from exc
+    data = load_json_file(p)
     if not isinstance(data, dict) or data.get("kind") != kind:
         got = data.get("kind") if isinstance(data, dict) else type(data).__name__
         raise FileFormatError(f"{p}: expected a '{kind}' file, found {got!r}")

@@ -2,8 +2,8 @@
 
 Each request is one JSON object on one line with an integer `id`; its reply
 carries the same `id`. Either side accepts lines up to `MAX_MESSAGE_BYTES`.
-The servers are the simulator's (`rpgrip.sim.arm_server`, `rpgrip.sim.camera_server`)
-or a real device's bridge process speaking the same protocol.
+The servers are the simulator's (its arm and camera endpoints) or a real
+device's bridge process speaking the same protocol.
 """
 
 from __future__ import annotations

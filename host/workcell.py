@@ -29,7 +29,7 @@ from rpgrip.host.sensor_model import SensorModel
 
 def open_arm_driver(ends: Endpoints) -> ArmDriver:
     """The arm driver the endpoints name: "socket"/"sim", the arm wire protocol
-    (`rpgrip.sim.arm_server`'s docstring) that the simulator and a real arm's
+    (`rpgrip.host.arm_driver`'s docstring) that the simulator and a real arm's
     bridge serve. A real arm without such a bridge implements `ArmDriver`
     (joint_names, limits, joint_state, start, wait, stop) and is passed to
     `WorkCell` directly."""

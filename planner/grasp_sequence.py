@@ -137,7 +137,8 @@ class GraspAttempt:
 
 
 @contextlib.contextmanager
-def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
+def timed(seconds: dict[str, float], name: str) -> Iterator[None]:
+    """Add the wall time of the block to seconds[name] (a stage's seconds)."""
     t0 = time.perf_counter()
     try:
         yield
@@ -179,7 +180,7 @@ def grasp_object(
     att = GraspAttempt()
     decided = False
     try:
-        with _timed(att.seconds, "capture"):
+        with timed(att.seconds, "capture"):
             _out_of_view(arm, cell)
             shot = camera.capture()
             cloud = capture_object_cloud(shot.points, cell.workspace.box)
@@ -187,12 +188,12 @@ def grasp_object(
             arm.set_target(object_obstacle(cloud, table_top_z=cell.table_top_z))
         att.cloud, att.capture_stamp = cloud, shot.stamp
         obs.captured(shot, cloud)
-        with _timed(att.seconds, "plan"):
+        with timed(att.seconds, "plan"):
             att.ranked = plan_grasps(model, cloud, camera=shot.camera_position, support=table,
                                      rng=rng, top_k=top_k)  # fmt: skip
         att.candidates = len(att.ranked)
         obs.planned(att)
-        with _timed(att.seconds, "choose"):
+        with timed(att.seconds, "choose"):
             att.rank, att.reach = choose_grasp(arm, att.ranked)
         chosen = att.ranked[att.rank]
         att.grasp, att.grasp_name = int(chosen.grasp), chosen.name
@@ -206,7 +207,7 @@ def grasp_object(
         att.rp_before_deg = [round(float(v), 1) for v in np.degrees(rp_now)]
         att.rp_target_deg = [round(float(v), 1) for v in np.degrees(chosen.h_c[:2])]
         if np.degrees(np.abs(chosen.h_c[:2] - rp_now)).max() > rp_tolerance_deg:
-            with _timed(att.seconds, "reconfigure"):
+            with timed(att.seconds, "reconfigure"):
                 att.reconfigured = True
                 try:
                     reconfigure(arm, gripper, chosen.h_c[:2])
@@ -215,13 +216,13 @@ def grasp_object(
                         f"{type(exc).__name__}: {exc}", "reconfiguration failed"
                     ) from exc
         obs.approaching(att)
-        with _timed(att.seconds, "approach_grip"):
+        with timed(att.seconds, "approach_grip"):
             approach_open(arm, att.reach.pose, chosen.h_c)
             obs.at_grasp(att)
             att.verdict = grip(gripper, chosen.motor)
         gripped_at = {f: t.motor_rad for f, t in gripper.tendons().items()}
         obs.gripped(att)
-        with _timed(att.seconds, "lift_hold"), lifted(arm, gripper):
+        with timed(att.seconds, "lift_hold"), lifted(arm, gripper):
             att.lifted = True
             obs.holding(att)
             try:
@@ -252,4 +253,4 @@ def grasp_object(
     return att
 
 
-__all__ = ["STAGES", "GraspAttempt", "GraspObserver", "grasp_object"]
+__all__ = ["STAGES", "GraspAttempt", "GraspObserver", "grasp_object", "timed"]

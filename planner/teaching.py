@@ -21,7 +21,7 @@ The steps (paper section V.A):
 
 An `Operator` is the person. `ConsoleOperator` asks one at the terminal
 (`rpgrip teach`); in the simulator a scripted operator plays the person through
-this same function (`rpgrip.sim.teaching`).
+this same function (`rpgrip record`).
 """
 
 from __future__ import annotations

@@ -9,46 +9,8 @@ answered at once from the state of the latest tick, by per-connection threads
 that never touch the physics engine. `PybulletArmBackend` is the arm in
 pybullet (POSITION_CONTROL, forces from the URDF effort limits).
 
-Wire protocol (version 1, `ARM_PROTOCOL_VERSION`)
--------------------------------------------------
-UNIX stream socket; each message is one JSON object on one line (UTF-8, '\\n'
-terminated, at most `MAX_MESSAGE_BYTES`). Each request carries an integer
-`id` and an `op`; its reply carries the same `id`, `"ok": true|false`, and
-`sim_time` (s, the latest tick). A client may pipeline requests on a connection;
-replies come in order. Failures are typed replies:
-
-    {"id": 7, "ok": false, "error": "TrajectoryRejected", "message": "..."}
-
-with `error` one of `TrajectoryRejected` (bad or limit-breaking trajectory, or
-it does not start where the arm is), `CommandRejected` (busy, unknown goal),
-`Stalled` (the simulation has not stepped for `stall_after` wall s: its state
-would be stale), `ProtocolError` (not JSON, unknown op, missing fields). Ops:
-
-    {"op": "info"}   -> {"protocol": 1, "joint_names": [...], "limits": {"lower": [...],
-                         "upper": [...], "velocity": [...], "effort": [...]},
-                         "start_tolerance": rad, "path_tolerance": rad|null}
-                        (limits: null stands for no limit)
-    {"op": "state"}  -> {"q": [...], "dq": [...], "sim_time": s}
-    {"op": "execute", "t": [N], "q": [[dof] x N], "dq": [[dof] x N] (optional),
-     "path_tolerance": rad|null (optional; default the server's)}
-                     -> {"goal": int}. `t` starts at 0 and increases strictly; the
-                        trajectory starts at the next tick; its first sample must be within
-                        `start_tolerance` of the arm; between samples it is a cubic
-                        Hermite spline with `dq`, linear without. Checked as
-                        `JointTrajectory` against the limits. Rejected while another goal
-                        is active. Each tick's error is |q measured - q desired| at that
-                        tick's sim time; over `path_tolerance` the goal ends "aborted".
-    {"op": "goal", "goal": int, "wait": s (optional, <= 5)}
-                     -> {"goal": int, "status": "pending"|"active"|"succeeded"|"stopped"|
-                         "aborted", "report": null | {ExecutionReport.to_dict()}}
-                        With `wait`, answers when the goal is done or after `wait`
-                        wall seconds, whichever is first (a long poll).
-    {"op": "stop"}   -> {"goal": int|null, "status": ...}: answered after the tick that
-                        applied it: the active goal ends "stopped" and the arm holds where
-                        it was at that tick. Without an active goal the arm holds where it is.
-
-Times: `t`, `sim_time` and report durations are simulation seconds; `wait` and
-`stall_after` are wall seconds. The server never blocks the physics loop on a client.
+It serves the arm wire protocol that `rpgrip.host.arm_driver`'s docstring
+specifies (`SimArmDriver` is its client).
 """
 
 from __future__ import annotations

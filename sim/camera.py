@@ -54,12 +54,9 @@ class CameraError(RpgripError, ValueError):
 
 
 @dataclass(frozen=True)
-class Intrinsics:
-    width: int = 640
-    height: int = 480
-    fov_deg: float = 45.0  # vertical field of view (Kinect-like: 58 x 45 at 4:3)
-    near: float = 0.1  # m, clipping planes of the depth range
-    far: float = 2.0
+class Intrinsics(CameraIntrinsics):
+    """The cell's pinhole (`CameraIntrinsics`: 640 x 480, a 45 degree vertical
+    field of view, Kinect-like 58 x 45 at 4:3) as pybullet renders it, checked."""
 
     @classmethod
     def of(cls, cell_intrinsics: CameraIntrinsics) -> Intrinsics:
@@ -74,22 +71,6 @@ class Intrinsics:
             raise CameraError(f"fov {self.fov_deg} deg: use 1..170")
         if not 0 < self.near < self.far:
             raise CameraError(f"near {self.near} and far {self.far}: need 0 < near < far")
-
-    @property
-    def fy(self) -> float:
-        return self.height / 2.0 / math.tan(self.fov_deg * DEG / 2.0)
-
-    @property
-    def fx(self) -> float:
-        return self.fy  # square pixels
-
-    @property
-    def cx(self) -> float:
-        return self.width / 2.0
-
-    @property
-    def cy(self) -> float:
-        return self.height / 2.0
 
     def projection(self) -> list[float]:
         """The OpenGL projection matrix, column-major, as pybullet takes it."""

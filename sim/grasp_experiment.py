@@ -39,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from rpgrip.host.files import write_json_atomic
-from rpgrip.planner.grasp_sequence import GraspAttempt, GraspObserver
+from rpgrip.host.workcell import WorkCell
+from rpgrip.planner.grasp_sequence import GraspAttempt, GraspObserver, timed
 from rpgrip.sim.jobs import run_jobs
 from rpgrip.sim.objects import ObjectSpec, parse_object_line
 from rpgrip.sim.stats import format_rate, wilson_interval
@@ -102,14 +103,13 @@ def candidates_fingerprint(candidates: Sequence[Any]) -> str:
     return fingerprint(np.array(rows) if rows else np.zeros((0,)))
 
 
-def host_cell(sim: Any, sensor_model: str | None, camera: bool = False) -> Any:
+def host_cell(sim: Any, sensor_model: str | None, camera: bool = False) -> WorkCell:
     """The host side on a running simulator, as on the cell: `WorkCell.open` on
     the simulator's endpoints (the arm with the cell's obstacles, the gripper,
     and with `camera` the camera), with the sensor model from `sensor_model` (a
     JSON path; None: nominal). The bus latency the simulator's servos need comes
     with the endpoints."""
     from rpgrip.host.sensor_model import SensorModel
-    from rpgrip.host.workcell import WorkCell
 
     model = SensorModel.nominal() if sensor_model is None else SensorModel.load(sensor_model)
     return WorkCell.open(sim.endpoints, sensor_model=model, camera=camera)
@@ -161,16 +161,6 @@ class TrialResult:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-@contextlib.contextmanager
-def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
-    """Add the wall time of the block to seconds[name]."""
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        seconds[name] = round(seconds.get(name, 0.0) + time.perf_counter() - t0, 3)
 
 
 class _TrialObserver(GraspObserver):
@@ -242,7 +232,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     assert obj is not None
     seed_planners(spec.seed)
     t_all = time.perf_counter()
-    with _timed(res.seconds, "start"):
+    with timed(res.seconds, "start"):
         model = GraspModel.load(spec.model_path)
         # The arm starts parked at the capture pose and the physics held (lockstep)
         # until the grasp is chosen: the camera sees the object exactly as it
