@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,8 @@ log = logging.getLogger(__name__)
 # millimetres of a first-order approach, the stall detection's quiet reads, a bus
 # shared with other work.
 MOTION_MARGIN_S = 3.0
+# How long `connect` waits for the sensor board's first sample after starting it.
+FIRST_SAMPLE_TIMEOUT_S = 5.0
 
 
 class UnsafeCommand(RpgripError):
@@ -101,11 +104,15 @@ class Gripper:
 
     # --- connection -------------------------------------------------------
     def connect(self) -> Gripper:
+        """Open both ports, set the servos up and start the sensor stream; returns
+        once the first sample is in, so that the state is readable at once."""
         self.sensors.connect()
         try:
             self.bus.connect(self._servo_port, self._drive_config.baud)
             self.drive.setup()
+            started = time.monotonic()
             self.sensors.start()
+            self.sensors.wait_for_stream(started, FIRST_SAMPLE_TIMEOUT_S)
         except Exception:
             self.disconnect()
             raise

@@ -395,6 +395,21 @@ class SensorBoard:
                     raise CommTimeout(f"no sample within {timeout} s on {self.port}")
                 self._new_sample.wait(left)
 
+    def wait_for_stream(self, since: float, timeout: float = 5.0) -> SensorSample:
+        """Wait for a sample received after `since` (host `time.monotonic()`),
+        consuming none: `latest()` then has fresh data. CommTimeout if none comes."""
+        deadline = time.monotonic() + timeout
+        with self._new_sample:
+            while True:
+                self._check_error()
+                sample = self._latest
+                if sample is not None and sample.received >= since:
+                    return sample
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise CommTimeout(f"no sample within {timeout} s of starting on {self.port}")
+                self._new_sample.wait(left)
+
     def samples(self, timeout: float = 1.0) -> Iterator[SensorSample]:
         """Iterate over fresh samples until streaming stops or the link fails."""
         while self._streaming or self._restoring:

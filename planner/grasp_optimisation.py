@@ -571,10 +571,11 @@ def generate_grasps(
         int(best_ok.sum()) if enclosure is not None else -1
     )  # final samples meeting the rule
     if shelf:
-        g, best_w, best_c, best_s, best_ok = (
-            np.concatenate([now, *(part[k] for part in shelf)])
-            for k, now in enumerate((g, best_w, best_c, best_s, best_ok))
-        )
+        g = np.concatenate([g, *(part[0] for part in shelf)])
+        best_w = np.concatenate([best_w, *(part[1] for part in shelf)])
+        best_c = np.concatenate([best_c, *(part[2] for part in shelf)])
+        best_s = np.concatenate([best_s, *(part[3] for part in shelf)])
+        best_ok = np.concatenate([best_ok, *(part[4] for part in shelf)])
     order = np.argsort(-rank_key(best_s, best_ok), kind="stable")
     kept: list[int] = []
     for i in order:

@@ -174,7 +174,8 @@ def _place_and_hold(spec: CeilingSpec, taught: TaughtGrasp, outcome: TypeOutcome
 
 def ceiling_job(payload: dict[str, Any]) -> dict[str, Any]:
     """`rpgrip.sim.jobs`' entry point: every grasp type on one object-pose."""
-    return run_ceiling(CeilingSpec(**dict(payload, grasps=tuple(payload["grasps"]))))
+    fields: dict[str, Any] = dict(payload, grasps=tuple(payload["grasps"]))
+    return run_ceiling(CeilingSpec(**fields))
 
 
 def run_ceiling(spec: CeilingSpec) -> dict[str, Any]:

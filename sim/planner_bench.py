@@ -221,14 +221,14 @@ def _recall(model: Any, demos: list[Demonstration], seed: int, settings: dict[st
             }
         )
     found = [r for r in rows if r["position_error_m"] is not None]
+    position_errors = np.array([r["position_error_m"] for r in found], dtype=float)
     return {
         "what": "plan on each training cloud: the demonstrated grasp's best candidate vs the "
         "demonstrated h_w (angle errors of ~180 deg can be the object's symmetry)",
-        "top_is_demonstrated": float(np.mean([r["top_is_demonstrated"] for r in rows])),
+        "top_is_demonstrated": sum(bool(r["top_is_demonstrated"]) for r in rows)
+        / max(1, len(rows)),
         "found_in_top_k": len(found) / max(1, len(rows)),
-        "median_position_error_m": float(np.median([r["position_error_m"] for r in found]))
-        if found
-        else None,
+        "median_position_error_m": float(np.median(position_errors)) if found else None,
         "median_angle_error_deg": float(np.median([r["angle_error_deg"] for r in found]))
         if found
         else None,

@@ -27,7 +27,8 @@ MAX_COUNT = 1023
 def ideal_counts(millivolts: np.ndarray | list[float]) -> np.ndarray:
     """What an ideal 10-bit ADC referenced to AVcc reads for these voltages."""
     mv = np.asarray(millivolts, dtype=float)
-    return np.clip(np.rint(mv * (MAX_COUNT / VREF_MV)), 0, MAX_COUNT)
+    counts: np.ndarray = np.clip(np.rint(mv * (MAX_COUNT / VREF_MV)), 0, MAX_COUNT)
+    return counts
 
 
 class SimulatedBoard(Protocol):
