@@ -476,9 +476,10 @@ def format_errors(table: dict[str, dict[str, dict[str, float]]]) -> list[str]:
 
 
 def calibration_job(payload: dict[str, Any]) -> dict[str, Any]:
-    """`rpgrip.sim.jobs`' entry point: a calibration session saved at `out`."""
-    calibrate_sim(payload["out"], seed=int(payload["seed"]))
-    return {"path": payload["out"]}
+    """`rpgrip.sim.jobs`' entry point: a calibration session saved at `out` (and
+    its recording at `data`, if given)."""
+    calibrate_sim(payload["out"], payload.get("data"), seed=int(payload["seed"]))
+    return {"path": payload["out"], "data": payload.get("data")}
 
 
 def calibrate_sim(out: str | Path, data: str | Path | None = None, seed: int = 0,

@@ -45,8 +45,25 @@ def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
         demos=Path(args.demos) if args.demos else None,
         sensor_model=args.sensor_model,
         ceiling=args.ceiling,
+        backend=_backend(args),
         **pace,
     )
+
+
+def _backend(args: argparse.Namespace) -> Any:
+    from rpgrip.sim.jobs import JobBackend
+
+    return JobBackend(args.backend, args.ray_address)
+
+
+def _add_backend_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="where the jobs run: processes on this machine (local), or one-CPU "
+                   "tasks on a Ray cluster (ray; pip install -e '.[ray]')")  # fmt: skip
+    p.add_argument("--ray-address", default=None,
+                   help="with --backend ray: the cluster to join (its head's address, or "
+                   "'auto' for the one this machine belongs to); without it a local "
+                   "cluster with --workers CPUs is started")  # fmt: skip
 
 
 def _finish(report: dict[str, Any], work_dir: Path, json_out: str | None) -> None:
@@ -123,8 +140,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     config = ExperimentConfig(objects=[], seed=args.seed, workers=args.workers,
                               firmware=args.firmware, work_dir=Path(args.work_dir),
-                              grasps=tuple(args.grasps),
-                              sensor_model=args.sensor_model)  # fmt: skip
+                              grasps=tuple(args.grasps), sensor_model=args.sensor_model,
+                              backend=_backend(args))  # fmt: skip
     records = record_training(config)
     print(json.dumps(records, indent=2))
     return 0 if all(r.get("path") for r in records) else 1
@@ -133,7 +150,22 @@ def _cmd_record(args: argparse.Namespace) -> int:
 def _cmd_calibrate_sim(args: argparse.Namespace) -> int:
     from rpgrip.sim.calibration_session import calibrate_sim
 
-    calibrate_sim(args.out, args.data, args.seed)
+    backend = _backend(args)
+    if backend.kind == "local":  # here, printing the session's figures as it goes
+        calibrate_sim(args.out, args.data, args.seed)
+        return 0
+    from rpgrip.sim.grasp_experiment import CALIBRATE_TIMEOUT
+    from rpgrip.sim.jobs import run_jobs
+
+    payload = {"out": str(Path(args.out).resolve()), "seed": args.seed,
+               "data": str(Path(args.data).resolve()) if args.data else None}  # fmt: skip
+    (r,) = run_jobs("calibrate", [payload], workers=1, timeout=CALIBRATE_TIMEOUT,
+                    backend=backend)  # fmt: skip
+    if "crashed" in r:
+        print(f"the calibration session failed: {r['crashed']}")
+        return 1
+    kept = f", its recording to {r['data']}" if r["data"] else ""
+    print(f"sensor model written to {r['path']}{kept}")
     return 0
 
 
@@ -161,6 +193,7 @@ def _common(
     p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=ceiling,
                    help="also place each taught grasp type by ground truth on every "
                    "object-pose (the hand's ceiling; cached in the work folder)")  # fmt: skip
+    _add_backend_options(p)
     p.add_argument("--json", help="also write the report here")
 
 
@@ -333,6 +366,7 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     rec.add_argument("--work-dir", default="build/grasp", help="demos go to WORK_DIR/demos")
     rec.add_argument("--sensor-model", default="calibrate",
                      help="'calibrate', 'nominal', or a sensor-model JSON")  # fmt: skip
+    _add_backend_options(rec)
     rec.set_defaults(func=_cmd_record)
 
     cal = sub.add_parser("calibrate-sim", help="record a calibration session in the simulator "
@@ -340,6 +374,8 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     cal.add_argument("--out", required=True, help="sensor model JSON to write")
     cal.add_argument("--data", help="also keep the recording (.npz, as `rpgrip calibrate` reads)")
     cal.add_argument("--seed", type=int, default=0, help="the simulated gripper (sensor errors)")
+    _add_backend_options(cal)
+    cal.add_argument("--workers", type=int, default=1, help=argparse.SUPPRESS)
     cal.set_defaults(func=_cmd_calibrate_sim)
 
     bg = bench_sub.add_parser("grasp", help="the end-to-end experiment (paper Table 2)")

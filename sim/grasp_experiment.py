@@ -41,7 +41,7 @@ import numpy as np
 from rpgrip.host.files import write_json_atomic
 from rpgrip.host.workcell import WorkCell
 from rpgrip.planner.grasp_sequence import GraspAttempt, GraspObserver, timed
-from rpgrip.sim.jobs import run_jobs
+from rpgrip.sim.jobs import LOCAL, JobBackend, run_jobs
 from rpgrip.sim.objects import ObjectSpec, parse_object_line
 from rpgrip.sim.stats import format_rate, wilson_interval
 
@@ -379,6 +379,7 @@ class ExperimentConfig:
     # The trials' physics pace (the firmware in simavr keeps to the wall clock: 1).
     real_time_factor: float = TRIAL_REAL_TIME_FACTOR
     ceiling: bool = True  # place each taught grasp type by ground truth too (cached)
+    backend: JobBackend = LOCAL  # where the jobs run: this machine, or a Ray cluster
 
     @property
     def trial_rtf(self) -> float:
@@ -407,7 +408,7 @@ def record_training(
 
     # An operator repeats a demonstration that broke off (a device error): attempts=2.
     records = run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
-                       attempts=2, on_done=done)  # fmt: skip
+                       attempts=2, on_done=done, backend=config.backend)  # fmt: skip
     # ... and teaches again a grasp that did not hold its object, or that broke off
     # twice (the approach met the object: a planning failure repeats with the
     # same seed), with a new seed: the object settles, and the sensors read, a
@@ -425,7 +426,8 @@ def record_training(
                  for i in again]  # fmt: skip
         bar = Progress(len(retry), "re-teach")
         redone = run_jobs("record", retry, workers=config.workers, timeout=RECORD_TIMEOUT,
-                          attempts=2, on_done=functools.partial(_done_of, again, done))  # fmt: skip
+                          attempts=2, on_done=functools.partial(_done_of, again, done),
+                          backend=config.backend)  # fmt: skip
         for i, r in zip(again, redone, strict=True):
             if r.get("path"):  # the new teaching is kept, the earlier one noted
                 before = records[i]
@@ -460,7 +462,7 @@ def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = pri
     log("calibrating the gripper's sensor model (trackers on the links, eq. 2)")
     t0 = time.perf_counter()
     (r,) = run_jobs("calibrate", [{"out": str(out), "seed": config.seed}], workers=1,
-                    timeout=CALIBRATE_TIMEOUT, attempts=2)  # fmt: skip
+                    timeout=CALIBRATE_TIMEOUT, attempts=2, backend=config.backend)  # fmt: skip
     if "crashed" in r:
         raise RuntimeError(f"the calibration session failed: {r['crashed']}")
     log(f"  sensor model {out} ({time.perf_counter() - t0:.0f} s)")
@@ -561,7 +563,8 @@ def hand_ceiling(
             bar.update(f"{spec.object_label} pose {spec.pose}: {held}")
 
         raw = run_jobs("ceiling", [asdict(specs[i]) for i in todo], workers=config.workers,
-                       timeout=CEILING_TIMEOUT, attempts=2, on_done=done)  # fmt: skip
+                       timeout=CEILING_TIMEOUT, attempts=2, on_done=done,
+                       backend=config.backend)  # fmt: skip
         for i, r in zip(todo, raw, strict=True):
             if "crashed" in r:
                 r = {"object": specs[i].object_label, "pose": specs[i].pose,
@@ -683,7 +686,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
                                     "of": len(specs)})  # fmt: skip
 
     raw = run_jobs("trial", [asdict(s) for s in specs], workers=config.workers,
-                   timeout=TRIAL_TIMEOUT, on_done=done)  # fmt: skip
+                   timeout=TRIAL_TIMEOUT, on_done=done, backend=config.backend)  # fmt: skip
     results = []
     for s, r in zip(specs, raw, strict=True):
         if "crashed" in r:
@@ -701,6 +704,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "seed": config.seed,
         "models": list(config.models),
         "workers": config.workers,
+        "backend": {"kind": config.backend.kind, "address": config.backend.address},
         "firmware": config.firmware,
         "real_time_factor": config.trial_rtf,
         "sensor_model": sensor_model_path(config),

@@ -16,6 +16,12 @@ As with any multiprocessing program, a script that runs jobs keeps its work unde
 `if __name__ == "__main__":` (each job imports the script's main module).
 `python -m rpgrip.sim.jobs KIND IN.json OUT.json` runs one job in this process
 (to debug one).
+
+Two backends run the same `run_job`: `local` (the default, a thread per worker
+here) and `ray` (`rpgrip.sim.ray_backend`: each job a one-CPU Ray task that
+calls `run_job` on its node, its files carried by Ray, for a cluster). `JOB_FILES`
+says which payload fields name files, so that a backend without a shared disk
+can carry them.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +54,52 @@ JOB_KINDS: dict[str, str] = {
     "calibrate": "rpgrip.sim.calibration_session:calibration_job",
     "selftest": "rpgrip.sim.jobs:selftest_job",
 }
+
+
+@dataclass(frozen=True)
+class JobFiles:
+    """The payload fields of a job kind that name files: what it reads, what it
+    writes, the folders it writes into, and an object-list line (whose mesh file
+    it reads). A field set to None names no file."""
+
+    reads: tuple[str, ...] = ()
+    writes: tuple[str, ...] = ()
+    writes_into: tuple[str, ...] = ()
+    object_line: str | None = None
+
+
+JOB_FILES: dict[str, JobFiles] = {
+    "trial": JobFiles(
+        reads=("model_path", "sensor_model"),
+        writes_into=("snapshot_dir",),
+        object_line="object_line",
+    ),
+    "record": JobFiles(reads=("sensor_model",), writes=("out",), writes_into=("snapshot_dir",)),
+    "ceiling": JobFiles(reads=("sensor_model",), object_line="object_line"),
+    "calibrate": JobFiles(writes=("out", "data")),
+    "selftest": JobFiles(reads=("read",), writes=("write",), writes_into=("write_into",)),
+}
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class JobBackend:
+    """Where jobs run: "local" (processes on this machine) or "ray" (tasks on a
+    Ray cluster: `address` joins one, an address or "auto"; None starts a local
+    one with `workers` CPUs)."""
+
+    kind: str = "local"
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in BACKENDS:
+            raise ValueError(f"unknown job backend {self.kind!r} (use {', '.join(BACKENDS)})")
+        if self.address is not None and self.kind != "ray":
+            raise ValueError("a Ray address needs the ray backend (--backend ray)")
+
+
+LOCAL = JobBackend()
 
 # What the jobs import, loaded once by the fork server (nothing here starts a
 # thread or connects to pybullet at import: forking after that would be unsafe).
@@ -163,18 +216,24 @@ def run_jobs(
     timeout: float,
     attempts: int = 1,
     on_done: Callable[[int, dict[str, Any]], None] = lambda _i, _r: None,
+    backend: JobBackend = LOCAL,
 ) -> list[dict[str, Any]]:
-    """All jobs, `workers` processes at a time, results in input order. A job that
-    crashes is run again up to `attempts` times in all; the crashes are kept in
-    its result (`earlier_crashes`), so none goes unreported."""
+    """All jobs, `workers` at a time on `backend`, results in input order. A job
+    that crashes is run again up to `attempts` times in all; the crashes are kept
+    in its result (`earlier_crashes`), so none goes unreported."""
     results: list[dict[str, Any]] = [{} for _ in payloads]
     lock = threading.Lock()
+    run_one: Callable[[str, dict[str, Any], float], dict[str, Any]] = run_job
+    if backend.kind == "ray":
+        from rpgrip.sim.ray_backend import ray_runner
+
+        run_one = ray_runner(backend.address, workers).run
 
     def one(i: int) -> None:
         crashes: list[str] = []
         r: dict[str, Any] = {}
         for _ in range(max(1, attempts)):
-            r = run_job(kind, dict(payloads[i]), timeout)
+            r = run_one(kind, dict(payloads[i]), timeout)
             if "crashed" not in r:
                 break
             crashes.append(str(r["crashed"]))
@@ -190,8 +249,18 @@ def run_jobs(
 
 
 def selftest_job(payload: dict[str, Any]) -> dict[str, Any]:
-    """The runner checking itself: reports the process it ran in, or misbehaves
-    as asked (`sleep` seconds, `crash` by SIGKILL, `raise` a message)."""
+    """The runner checking itself: reports the process it ran in, copies the file
+    `read` to `write` and into the folder `write_into`, or misbehaves as asked
+    (`sleep` seconds, `crash` by SIGKILL, `raise` a message)."""
+    read = payload.get("read")
+    if read:
+        data = Path(read).read_bytes()
+        if payload.get("write"):
+            Path(payload["write"]).write_bytes(data)
+        if payload.get("write_into"):
+            copy = Path(payload["write_into"]) / "copy" / Path(read).name
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            copy.write_bytes(data)
     if payload.get("raise"):
         raise RuntimeError(str(payload["raise"]))
     if payload.get("crash"):
@@ -204,6 +273,9 @@ def selftest_job(payload: dict[str, Any]) -> dict[str, Any]:
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "query_threads": worker_threads(),
         "preloaded": all(m in sys.modules for m in PRELOAD),
+        "read": read,
+        "read_inode": os.stat(read).st_ino if read else None,  # a copy, or the file itself
+        "written_into": payload.get("write_into"),
     }
 
 
