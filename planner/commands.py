@@ -41,6 +41,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         report_dir=args.report,
         files=[Path(p).name for p in args.demos],
         support_height=None if args.no_support else args.support_height,
+        views=args.views,
     )
     out = model.save(args.out)
     links = sum(len(g.contacts.models) for g in model.grasps)
@@ -178,6 +179,11 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     learn.add_argument(
         "--no-support", action="store_true", help="learn no enclosure depth (no table known)"
     )
+    learn.add_argument(
+        "--views", type=int, default=None, metavar="N",
+        help="learn from each demonstration's first N views only (1: the one view a test "
+             "object is seen from); default: all",
+    )  # fmt: skip
     learn.set_defaults(func=_cmd_learn)
 
     plan = sub.add_parser("plan", help="ranked grasps for a test object's point cloud")

@@ -16,6 +16,7 @@ or other-gripper file raises `DemonstrationFileError` (or its subclass
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,6 +127,21 @@ class Demonstration:
             cams.setflags(write=False)
             object.__setattr__(self, "views", views)
             object.__setattr__(self, "cameras", cams)
+
+    def first_views(self, n: int) -> Demonstration:
+        """This demonstration with its cloud cut to its first `n` views (view 0 is
+        the one the cell's camera took, as it sees a test object); one with no
+        more views than that is returned as it is."""
+        if n < 1:
+            raise DemonstrationError(f"a demonstration keeps at least 1 view, got {n}")
+        if self.views is None or self.cameras is None or n >= len(self.cameras):
+            return self
+        keep = self.views < n
+        if not keep.any():
+            raise DemonstrationError(f"the first {n} view(s) of {self.object_name} hold no point")
+        return dataclasses.replace(
+            self, cloud=self.cloud[keep], views=self.views[keep], cameras=self.cameras[:n]
+        )
 
     def view_clouds(self) -> list[tuple[FloatArray, FloatArray]]:
         """(points, camera) per view: one pair for a single-view demonstration."""

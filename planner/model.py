@@ -296,6 +296,7 @@ def learn_model(
     skip_no_contact: bool = False,
     min_fingers: int = 1,
     support_height: float | None = None,
+    views: int | None = None,
 ) -> tuple[GraspModel, list[KinaestheticResult]]:
     """One trained grasp per demonstration (its cloud is the object's cloud).
 
@@ -312,6 +313,9 @@ def learn_model(
     on (normal +z); each grasp then keeps its demonstration's enclosure depth
     (`rpgrip.planner.enclosure`), which planning with a support holds it to.
     None: no depth rule.
+    views: learn from each demonstration's first `views` views only
+    (`Demonstration.first_views`; 1: the single view a test object is seen
+    from); None: all of them.
     Returns the model and the optimisation results ([] without `optimise`)."""
     if not demos:
         raise ModelError("no demonstrations given: learning needs at least one")
@@ -327,6 +331,8 @@ def learn_model(
             )
     if config_sigma is None:
         config_sigma = default_config_sigma()
+    if views is not None:
+        demos = [d.first_views(views) for d in demos]
     hand = HandModel.from_spec(spec)
     grasps, results, sources, skipped = [], [], [], []
     for i, d in enumerate(demos):
@@ -380,6 +386,7 @@ def learn_model(
         "skipped": skipped,
         "min_fingers": int(min_fingers),
         "support_height": None if support_height is None else float(support_height),
+        "views": views,
     }
     model = GraspModel(tuple(grasps), spec.name, tuple(sources), bool(optimise), learner)
     return model, results

@@ -46,6 +46,7 @@ def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
         sensor_model=args.sensor_model,
         ceiling=args.ceiling,
         backend=_backend(args),
+        training_views=args.training_views or None,
         **pace,
     )
 
@@ -193,6 +194,9 @@ def _common(
     p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=ceiling,
                    help="also place each taught grasp type by ground truth on every "
                    "object-pose (the hand's ceiling; cached in the work folder)")  # fmt: skip
+    p.add_argument("--training-views", type=int, default=1, metavar="N",
+                   help="learn from the first N views of each demonstration's turntable "
+                   "scan (default 1: the one view a test object is seen from; 0: all)")  # fmt: skip
     _add_backend_options(p)
     p.add_argument("--json", help="also write the report here")
 

@@ -380,6 +380,11 @@ class ExperimentConfig:
     real_time_factor: float = TRIAL_REAL_TIME_FACTOR
     ceiling: bool = True  # place each taught grasp type by ground truth too (cached)
     backend: JobBackend = LOCAL  # where the jobs run: this machine, or a Ray cluster
+    # Learn from each demonstration's first N turntable views (None: all). 1, the
+    # one view the cell's camera takes, is how test objects are seen (and how the
+    # paper and `rpgrip teach` see training objects): on test, seed 0 it held
+    # 22/60 and 13/60 against 20/60 and 11/60 from all 4 views (within noise).
+    training_views: int | None = 1
 
     @property
     def trial_rtf(self) -> float:
@@ -499,6 +504,7 @@ def learn_models(
             demos, optimise=m == "optimised", seed=config.seed, names=names, files=paths,
             report_dir=config.work_dir / "kinaesthetic" if m == "optimised" else None,
             skip_no_contact=True, min_fingers=OPPOSITION_FINGERS, support_height=TABLE_TOP_Z,
+            views=config.training_views,
         )  # fmt: skip
         for k in model.learner.get("skipped", []):
             log(f"  {m}: {k['name']} left out: {k['reason']}")
@@ -705,6 +711,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "models": list(config.models),
         "workers": config.workers,
         "backend": {"kind": config.backend.kind, "address": config.backend.address},
+        "training_views": config.training_views,
         "firmware": config.firmware,
         "real_time_factor": config.trial_rtf,
         "sensor_model": sensor_model_path(config),

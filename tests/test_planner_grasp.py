@@ -75,6 +75,22 @@ def test_demonstration_round_trip(tmp_path: Path) -> None:
     assert [p.name for p in path.parent.iterdir()] == ["demo.npz"]  # no temporary left
 
 
+def test_a_scan_cut_to_its_first_views_keeps_their_points_and_cameras() -> None:
+    """A turntable scan learned from as a test object is seen: view 0 alone."""
+    cloud = ellipsoid_cloud(2000)
+    views = np.arange(len(cloud)) % 3
+    cams = np.array([CAMERA, -np.asarray(CAMERA), [0.0, 0.0, 1.0]])
+    scan = _demo(cloud=cloud, views=views, cameras=cams)
+    one = scan.first_views(1)
+    assert np.array_equal(one.cloud, cloud[views == 0])
+    assert one.cameras is not None and one.cameras.tolist() == [CAMERA.tolist()]
+    assert [cam.tolist() for _, cam in one.view_clouds()] == [CAMERA.tolist()]
+    assert len(scan.first_views(2).view_clouds()) == 2
+    assert scan.first_views(3) is scan and _demo().first_views(1).views is None
+    with pytest.raises(DemonstrationError, match="at least 1 view"):
+        scan.first_views(0)
+
+
 def test_demonstration_bad_files(tmp_path: Path) -> None:
     with pytest.raises(DemonstrationFileError, match="no such"):
         Demonstration.load(tmp_path / "missing.npz")
