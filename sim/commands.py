@@ -379,7 +379,6 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     cal.add_argument("--data", help="also keep the recording (.npz, as `rpgrip calibrate` reads)")
     cal.add_argument("--seed", type=int, default=0, help="the simulated gripper (sensor errors)")
     _add_backend_options(cal)
-    cal.add_argument("--workers", type=int, default=1, help=argparse.SUPPRESS)
     cal.set_defaults(func=_cmd_calibrate_sim)
 
     bg = bench_sub.add_parser("grasp", help="the end-to-end experiment (paper Table 2)")
