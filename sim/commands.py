@@ -64,7 +64,7 @@ def _add_backend_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None,
                    help="with --backend ray: the cluster to join (its head's address, or "
                    "'auto' for the one this machine belongs to); without it a local "
-                   "cluster with --workers CPUs is started")  # fmt: skip
+                   "cluster is started for the run (as many CPUs as jobs in flight)")  # fmt: skip
 
 
 def _finish(report: dict[str, Any], work_dir: Path, json_out: str | None) -> None:
