@@ -52,17 +52,25 @@ def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
 
 
 def _backend(args: argparse.Namespace) -> Any:
+    """The jobs' backend (an address alone means ray); a Ray cluster is joined, or
+    a local one started, now: a bad address fails before any work is done."""
     from rpgrip.sim.jobs import JobBackend
 
-    return JobBackend(args.backend, args.ray_address)
+    kind = args.backend or ("ray" if args.ray_address else "local")
+    backend = JobBackend(kind, args.ray_address)
+    if kind == "ray":
+        from rpgrip.sim.ray_backend import ray_runner
+
+        ray_runner(args.ray_address, getattr(args, "workers", 1))
+    return backend
 
 
 def _add_backend_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="where the jobs run: processes on this machine (local), or one-CPU "
-                   "tasks on a Ray cluster (ray; pip install -e '.[ray]')")  # fmt: skip
+    p.add_argument("--backend", choices=("local", "ray"), default=None,
+                   help="where the jobs run: processes on this machine (local, the default), "
+                   "or one-CPU tasks on a Ray cluster (ray; pip install -e '.[ray]')")  # fmt: skip
     p.add_argument("--ray-address", default=None,
-                   help="with --backend ray: the cluster to join (its head's address, or "
+                   help="the Ray cluster to join (implies --backend ray): its head's HOST:PORT, or "
                    "'auto' for the one this machine belongs to); without it a local "
                    "cluster is started for the run (as many CPUs as jobs in flight)")  # fmt: skip
 

@@ -406,10 +406,12 @@ def record_training(
         for n in config.grasps
     ]  # fmt: skip
     bar = Progress(len(payloads), "record")
+    trained_on = {g.number: g.object for g in taught_grasps_for(config)}
 
     def done(i: int, r: dict[str, Any]) -> None:
         what = r.get("crashed") or r.get("reason", "")
-        bar.update(f"grasp {config.grasps[i]} ({r.get('object', '?')}): {what}")
+        on = r.get("object") or trained_on[config.grasps[i]]
+        bar.update(f"grasp {config.grasps[i]} ({on}): {what}")
 
     # An operator repeats a demonstration that broke off (a device error): attempts=2.
     records = run_jobs("record", payloads, workers=config.workers, timeout=RECORD_TIMEOUT,
@@ -425,7 +427,10 @@ def record_training(
             break
         log(
             f"  teaching again (try {teaching + 1} of {TEACHINGS}): "
-            + ", ".join(f"grasp {config.grasps[i]} ({records[i].get('reason')})" for i in again)
+            + ", ".join(
+                f"grasp {config.grasps[i]} ({records[i].get('reason') or 'it broke off'})"
+                for i in again
+            )
         )
         retry = [dict(payloads[i], seed=payloads[i]["seed"] + RETEACH_SEED_STEP * teaching)
                  for i in again]  # fmt: skip
@@ -703,6 +708,11 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
     summary = summarise(results, config.models, grasp_names, ceiling if config.ceiling else None)
     from rpgrip.sim.ceiling import summarise_ceiling
 
+    backend: dict[str, Any] = {"kind": config.backend.kind, "address": config.backend.address}
+    if config.backend.kind == "ray":  # the cluster the jobs ran on
+        from rpgrip.sim.ray_backend import ray_runner
+
+        backend.update(ray_runner(config.backend.address, config.workers).cluster())
     report: dict[str, Any] = {
         "bench": "grasp",
         "objects": [o.label for o in config.objects],
@@ -710,7 +720,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "seed": config.seed,
         "models": list(config.models),
         "workers": config.workers,
-        "backend": {"kind": config.backend.kind, "address": config.backend.address},
+        "backend": backend,
         "training_views": config.training_views,
         "firmware": config.firmware,
         "real_time_factor": config.trial_rtf,

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rpgrip.host.errors import RpgripError
 from rpgrip.host.files import write_json_atomic
 from rpgrip.host.threads import worker_threads
 
@@ -83,6 +84,10 @@ JOB_FILES: dict[str, JobFiles] = {
 BACKENDS = ("local", "ray")
 
 
+class JobBackendError(RpgripError, ValueError):
+    """The backend settings are wrong, or the backend cannot run jobs here."""
+
+
 @dataclass(frozen=True)
 class JobBackend:
     """Where jobs run: "local" (processes on this machine) or "ray" (tasks on a
@@ -94,9 +99,9 @@ class JobBackend:
 
     def __post_init__(self) -> None:
         if self.kind not in BACKENDS:
-            raise ValueError(f"unknown job backend {self.kind!r} (use {', '.join(BACKENDS)})")
+            raise JobBackendError(f"unknown job backend {self.kind!r} (use {', '.join(BACKENDS)})")
         if self.address is not None and self.kind != "ray":
-            raise ValueError("a Ray address needs the ray backend (--backend ray)")
+            raise JobBackendError("a Ray address needs the ray backend (--backend ray)")
 
 
 LOCAL = JobBackend()

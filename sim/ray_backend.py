@@ -30,12 +30,13 @@ import functools
 import hashlib
 import importlib
 import os
+import socket
 import tempfile
 import threading
 from pathlib import Path
 from typing import Any
 
-from rpgrip.sim.jobs import JOB_FILES, JobFiles, run_job
+from rpgrip.sim.jobs import JOB_FILES, JobBackendError, JobFiles, run_job
 
 # Seconds a task may take beyond its job's own limit (carrying files, starting a
 # Ray worker, the node's fork server) before the driver gives up on it.
@@ -45,8 +46,31 @@ TASK_MARGIN_S = 120.0
 CODE_PACKAGES = ("rpgrip.host", "rpgrip.planner", "rpgrip.protocol", "rpgrip.sim")
 
 
-class RayBackendError(RuntimeError):
+# Seconds to wait for a cluster's head to answer at an explicit host:port before
+# saying none is there (Ray itself retries for minutes).
+HEAD_CONNECT_TIMEOUT_S = 5.0
+
+
+class RayBackendError(JobBackendError):
     """Ray is not installed, or the cluster cannot be joined or started."""
+
+
+def check_head_answers(address: str, timeout: float = HEAD_CONNECT_TIMEOUT_S) -> None:
+    """For an address "host:port", that something listens there (RayBackendError
+    if not); "auto" and "ray://" addresses are left to Ray."""
+    if address == "auto" or "://" in address:
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise RayBackendError(f"a Ray address is HOST:PORT or 'auto', got {address!r}")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise RayBackendError(
+            f"no Ray cluster answers at {address} ({exc}): start its head there with "
+            "`ray start --head --port PORT`, or give the address `ray status` shows"
+        ) from exc
 
 
 @functools.cache
@@ -180,14 +204,24 @@ class RayRunner:
                     ray.init(num_cpus=max(1, cpus), include_dashboard=False,
                              log_to_driver=False, logging_level="ERROR")  # fmt: skip
                 else:
+                    check_head_answers(address)
                     ray.init(address=address, log_to_driver=False, logging_level="ERROR")
+            except RayBackendError:
+                raise
             except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ValueError
                 where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
-                raise RayBackendError(f"could not join {where}: {exc}") from exc
+                hint = " (is `ray start --head` running? rpgrip's flag is --ray-address)"
+                raise RayBackendError(f"could not join {where}: {exc}{hint}") from exc
             atexit.register(ray.shutdown)
         self._task = ray.remote(num_cpus=1, max_retries=0)(node_job)
         self._refs: dict[str, tuple[str, Any]] = {}  # content digest -> (name, object ref)
         self._lock = threading.Lock()
+
+    def cluster(self) -> dict[str, Any]:
+        """What the jobs run on: the cluster's alive nodes and CPUs."""
+        ray = self._ray
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        return {"nodes": len(nodes), "cpus": int(ray.cluster_resources().get("CPU", 0))}
 
     def _carry(self, path: str | Path) -> tuple[str, Any]:
         """The file in Ray's object store (once per content): (its name, its ref)."""

@@ -135,7 +135,7 @@ def test_a_small_experiment_on_ray_chooses_what_the_local_backend_chooses(tmp_pa
     (on_ray,) = report["trials"]
     assert on_ray["reason"] not in ("crashed", "device error"), on_ray
     assert all(Path(p).is_file() for p in on_ray["snapshots"])
-    assert report["backend"] == {"kind": "ray", "address": None}
+    assert report["backend"] == {"kind": "ray", "address": None, "nodes": 1, "cpus": 2}
 
     (spec,) = trial_specs(replace(config, backend=LOCAL), report["model_files"])
     (here,) = run_jobs("trial", [asdict(spec)], workers=1, timeout=TRIAL_TIMEOUT, backend=LOCAL)
@@ -151,6 +151,25 @@ def test_a_node_with_other_code_fails_its_jobs_rather_than_run_them():
     assert out["files"] == {}
     assert "runs other rpgrip code" in out["result"]["crashed"]
     assert ray_backend.code_digest() in out["result"]["crashed"]
+
+
+def test_an_address_where_no_head_answers_fails_at_once_with_what_to_start(capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    with pytest.raises(ray_backend.RayBackendError, match="no Ray cluster answers at"):
+        ray_backend.check_head_answers(f"127.0.0.1:{port}")
+    assert time.monotonic() - t0 < ray_backend.HEAD_CONNECT_TIMEOUT_S + 5
+    with pytest.raises(ray_backend.RayBackendError, match="HOST:PORT or 'auto'"):
+        ray_backend.check_head_answers("my-head")
+    # On the command line a wrong setting is a one-line error, before any work.
+    from rpgrip.host.cli import main
+
+    assert main(["bench", "grasp", "--backend", "local", "--ray-address", "auto"]) == 2
+    assert "a Ray address needs the ray backend" in capsys.readouterr().err
 
 
 def test_backend_settings_are_checked_and_a_missing_ray_says_what_to_install(monkeypatch):
