@@ -46,6 +46,11 @@ def _umask() -> int:
     return mask
 
 
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write bytes atomically (`_write_atomic`)."""
+    return _write_atomic(path, "wb", lambda f: f.write(data))
+
+
 def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
     """Write JSON atomically (`_write_atomic`)."""
 

@@ -66,7 +66,9 @@ def _backend(args: argparse.Namespace) -> Any:
 
 
 def _add_backend_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=("local", "ray"), default=None,
+    from rpgrip.sim.jobs import BACKENDS
+
+    p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="where the jobs run: processes on this machine (local, the default), "
                    "or one-CPU tasks on a Ray cluster (ray; pip install -e '.[ray]')")  # fmt: skip
     p.add_argument("--ray-address", default=None,

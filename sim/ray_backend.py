@@ -29,13 +29,13 @@ import dataclasses
 import functools
 import hashlib
 import importlib
-import os
 import socket
 import tempfile
 import threading
 from pathlib import Path
 from typing import Any
 
+from rpgrip.host.files import write_bytes_atomic
 from rpgrip.sim.jobs import JOB_FILES, JobBackendError, JobFiles, run_job
 
 # Seconds a task may take beyond its job's own limit (carrying files, starting a
@@ -256,11 +256,7 @@ class RayRunner:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
             return {"crashed": f"ray: {type(exc).__name__}: {first}"}
         for path, data in out["files"].items():
-            target = Path(path)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.part")
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
+            write_bytes_atomic(path, data)
         result: dict[str, Any] = out["result"]
         return result
 

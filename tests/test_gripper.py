@@ -90,11 +90,18 @@ def test_goals_and_currents_are_clamped(rig):
     assert goal_a == pytest.approx(cfg.current_limit_a, rel=0.01)
 
 
-def test_a_connected_gripper_has_its_sensor_state_at_once(rig):
-    """`connect` returns once the first sample is in: a state read right after it
-    (as the reconfiguration's first step does) finds fresh data, not CommTimeout."""
-    gripper = rig[0]
-    assert len(gripper.sensors.latest(max_age=5.0).counts) == len(SENSOR_JOINTS)
+def test_a_connected_gripper_has_its_sensor_state_at_once():
+    """`connect` returns once a sample of the new stream is in: a state read right
+    after it (as the reconfiguration's first step does) finds it, not CommTimeout
+    (the first sample comes milliseconds after the start)."""
+    bus, _ = gripper_bus({1: 2.0, 2: 2.5, 3: 3.0})
+    with SensorBoardEmulator() as sensors, bus:
+        ends = Endpoints(sensors.port, bus.path, bus_latency_ms=HOST_BUS_LATENCY_MS)
+        gripper = Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal())
+        t0 = time.monotonic()
+        with gripper:
+            sample = gripper.sensors.latest(max_age=5.0)
+            assert sample.received >= t0 and len(sample.counts) == len(SENSOR_JOINTS)
 
 
 def test_a_board_that_never_streams_fails_the_connect_with_a_timeout(monkeypatch):
