@@ -48,7 +48,11 @@ def _umask() -> int:
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
     """Write bytes atomically (`_write_atomic`)."""
-    return _write_atomic(path, "wb", lambda f: f.write(data))
+
+    def write(f: IO[Any]) -> None:
+        f.write(data)
+
+    return _write_atomic(path, "wb", write)
 
 
 def write_json_atomic(path: str | Path, data: dict[str, Any]) -> Path:
