@@ -659,6 +659,8 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         config.sensor_model != "calibrate"
         or (config.work_dir / f"sensor_model_seed{config.seed}.json").is_file()
     )
+    sensor_model_path(config, log)  # the calibration session, if it is not cached
+    t_calibrate = time.perf_counter() - t0
     demos_cached = False
     if config.demos is not None:
         records = [{"grasp": f"grasp{n}", "path": str(config.demos / f"grasp{n}.npz")}
@@ -670,14 +672,14 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         demos_cached = True
     else:
         records, demos_cached = cached_demonstrations(config, log)
-    t_record = time.perf_counter() - t0
+    t_record = time.perf_counter() - t0 - t_calibrate
     model_paths = learn_models(config, records, log)
-    t_learn = time.perf_counter() - t0 - t_record
+    t_learn = time.perf_counter() - t0 - t_calibrate - t_record
     ceiling: list[dict[str, Any]] = []
     ceiling_how: dict[str, Any] = {}
     if config.ceiling:
         ceiling, ceiling_how = hand_ceiling(config, log)
-    t_ceiling = time.perf_counter() - t0 - t_record - t_learn
+    t_ceiling = time.perf_counter() - t0 - t_calibrate - t_record - t_learn
     specs = trial_specs(config, model_paths)
     log(f"running {len(specs)} trials: {len(config.objects)} objects x {config.poses} poses x "
         f"{len(config.models)} model sets ({config.workers} workers, physics at "
@@ -737,6 +739,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "ceiling": ceiling,
         "trials": results,
         "seconds": {
+            "calibrate": round(t_calibrate, 1),
             "record": round(t_record, 1),
             "learn": round(t_learn, 1),
             "ceiling": round(t_ceiling, 1),
@@ -897,7 +900,7 @@ def format_table(summary: dict[str, Any], grasp_names: Sequence[str]) -> str:
     """The paper's Table 2 layout: a row per model set, a column per training grasp."""
     models = list(summary)
     head = f"{'models':10s} " + " ".join(f"{k + 1:>7d}" for k in range(len(grasp_names)))
-    lines = [head + f" {'all':>9s}"]
+    lines = [head + " all"]  # the rate's cell starts where its head does
     for m in models:
         s = summary[m]
         cells = []
