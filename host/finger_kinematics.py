@@ -75,3 +75,24 @@ def fingertip_position(
     last = finger_link_poses(finger, h_c, spec)[..., N_FLEXION, :, :]
     tip: np.ndarray = last[..., :3, 3] + last[..., :3, 2] * spec.link_lengths[N_FLEXION]
     return tip
+
+
+def closing_direction(finger: int, rp_rad: float = 0.0, spec: GripperSpec = DEFAULT_SPEC) -> np.ndarray:
+    """Unit vector in the palm plane along which `finger` pushes what it closes on
+    (its frame's +x, towards the palm axis, turned by its RP joint): (2,)."""
+    rp = rp_direction(finger) * rp_rad if finger in (1, 2) else 0.0
+    a = spec.finger_angles[finger] + np.pi + rp
+    return np.array([np.cos(a), np.sin(a)])
+
+
+def thumb_balance(rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC) -> float:
+    """The thumb's tendon tension per finger tension at which the three contact
+    forces cancel along the thumb's closing line (the links are alike, so a
+    tendon's pull maps to the same contact force on each): the fingers' closing
+    directions projected on the opposite of the thumb's. 1 at RP 0/0 (the Y
+    tripod: each finger at 120 degrees to the thumb), 1.73 at 30/30, 2 at 60/60
+    (both fingers face it). Never below 0.5: at the RP joints' range (0..90
+    degrees) it is at least 1."""
+    thumb = closing_direction(0, 0.0, spec)
+    push = sum(float(closing_direction(f, rp_rad[f - 1], spec) @ thumb) for f in (1, 2))
+    return max(-push, 0.5)

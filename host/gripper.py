@@ -26,6 +26,7 @@ import numpy as np
 from rpgrip.host.dynamixel import DynamixelBus
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.errors import RpgripError
+from rpgrip.host.finger_kinematics import thumb_balance
 from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.rp_lock import RPLock, rp_locks, tendon_tension
 from rpgrip.host.sensor_board import SensorBoard, SensorConfig
@@ -221,16 +222,50 @@ class Gripper:
         return verdict
 
     def close(self, effort: float = 0.5, timeout: float | None = None) -> dict[int, str]:
-        """Close all fingers fully, pulling at `effort` (0..1) of each tendon's limit;
-        fingers that meet the object stall on it."""
-        if not 0.0 < effort <= 1.0:
-            raise ValueError(f"effort must be in (0, 1], got {effort}")
+        """Close all fingers fully at `effort` (`grip_currents`, balanced); fingers
+        that meet the object stall on it."""
         tendons = self._drive_config.tendons
         cmd = MotorCommand(
             travel_m={t.finger: t.travel_rad * t.pulley_radius_m for t in tendons},
-            current_a={t.finger: effort * t.current_limit_a for t in tendons},
+            current_a=self.grip_currents(effort),
         )
         return self.grasp(cmd, timeout)
+
+    def grip_currents(
+        self,
+        effort: float,
+        *,
+        balanced: bool = True,
+        rp_rad: tuple[float, float] | None = None,
+    ) -> dict[int, float]:
+        """Finger -> goal current for a grip at `effort` (0..1): each RP finger pulls
+        `effort` of its tendon's current limit.
+
+        `balanced`: the thumb pulls what makes the contact forces cancel along its
+        closing line at the RP setting (`finger_kinematics.thumb_balance`: 1x a
+        finger's tension at RP 0/0, 2x at 60/60), read from the sensors unless
+        `rp_rad` gives it. Otherwise the thumb too pulls `effort` of its limit, and
+        its XM540 then pulls 2.25x a finger's XM430 at any setting: at RP 0 it
+        shoves the object into the fingers, whose servos give way."""
+        if not 0.0 < effort <= 1.0:
+            raise ValueError(f"effort must be in (0, 1], got {effort}")
+        tendons = {t.finger: t for t in self._drive_config.tendons}
+        currents = {f: effort * t.current_limit_a for f, t in tendons.items()}
+        if not balanced:
+            return currents
+        if rp_rad is None:
+            h_c = self.joint_state().h_c
+            rp_rad = (float(h_c[rp_index(1)]), float(h_c[rp_index(2)]))
+        servos = {s.finger: s for s in self.spec.servos}
+        finger_pull = np.mean([
+            tendon_tension(currents[f], servos[f].torque_per_amp, tendons[f].pulley_radius_m)
+            for f in (1, 2)
+        ])  # fmt: skip
+        thumb_pull = thumb_balance(rp_rad, self.spec) * float(finger_pull)
+        thumb = tendons[0]
+        amps = thumb_pull * thumb.pulley_radius_m / servos[0].torque_per_amp
+        currents[0] = min(amps, thumb.current_limit_a)
+        return currents
 
     def open(self, timeout: float | None = None) -> dict[int, str]:
         """Unwind every tendon to the open position (this unlocks the RP joints)."""

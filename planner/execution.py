@@ -139,15 +139,19 @@ def object_obstacle(
     )
 
 
-def grip_command(gripper: Gripper, effort: float, travel: float = 1.0) -> MotorCommand:
-    """Wind each tendon `travel` (0..1) of its full travel, pulling at `effort`
-    (0..1) of its current limit: what an operator sets when teaching a grip."""
+def grip_command(
+    gripper: Gripper, effort: float, travel: float = 1.0, *, balanced: bool = True
+) -> MotorCommand:
+    """Wind each tendon `travel` (0..1) of its full travel, the fingers pulling at
+    `effort` (0..1) of their current limit and the thumb, `balanced`, against them
+    at the RP joints' present setting (`Gripper.grip_currents`): what an operator
+    sets when teaching a grip."""
     if not (0.0 < effort <= 1.0 and 0.0 < travel <= 1.0):
         raise ValueError(f"effort and travel must be in (0, 1], got {effort}, {travel}")
     tendons = gripper.drive.config.tendons
     return MotorCommand(
         travel_m={t.finger: travel * t.travel_rad * t.pulley_radius_m for t in tendons},
-        current_a={t.finger: effort * t.current_limit_a for t in tendons},
+        current_a=gripper.grip_currents(effort, balanced=balanced),
     )
 
 

@@ -319,7 +319,9 @@ class _Session:
             with sim.locked() as world:  # the operator clamps the block under the hand
                 name = world.add_object(grip.obj, Pose(centre), fixed=True).name
             arm.move_line(at)
-        command = grip_command(g, grip.effort, grip.travel)
+        # Equal efforts: these grips are postures for the sensors to visit (the
+        # blocks are clamped), not objects to hold.
+        command = grip_command(g, grip.effort, grip.travel, balanced=False)
         self.drive_and_sample(index, command, timeout=6.0, stall_samples=stall_samples)
         truth = self.rec.truth[-1]
         self.log(f"  {grip.name}: {len(self.rec.grip)} samples; stall truth j1..j4 deg "

@@ -14,10 +14,11 @@ from rpgrip.host.dynamixel.protocol import HardwareErrorBit
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.errors import CommTimeout, HardwareError
 from rpgrip.host.files import FileFormatError
+from rpgrip.host.finger_kinematics import thumb_balance
 from rpgrip.host.gripper import Gripper, RPNotLocked, UnsafeCommand
 from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.sensor_model import SensorModel
-from rpgrip.host.spec import SENSOR_JOINTS
+from rpgrip.host.spec import SENSOR_JOINTS, rp_index
 from rpgrip.host.tendon_drive import DriveConfig, MotionTimeout, ServoClockStalled
 from rpgrip.sim.devices.sensor_board import SensorBoardEmulator
 from rpgrip.sim.emulate import HOST_BUS_LATENCY_MS, gripper_bus
@@ -52,6 +53,37 @@ def test_close_stalls_on_the_object_and_locks_rp_joints(rig):
     gripper.open()
     assert gripper.rp_locked == {1: False, 2: False}
     assert all(abs(s.motor_rad) < 0.05 for s in gripper.tendons().values())
+
+
+@pytest.mark.parametrize(("rp_deg", "ratio"), [((0, 0), 1.0), ((30, 30), math.sqrt(3)),
+                                              ((60, 60), 2.0), ((90, 90), math.sqrt(3))])  # fmt: skip
+def test_thumb_balance_cancels_the_fingers_pull_along_its_line(rp_deg, ratio):
+    assert thumb_balance(tuple(np.radians(rp_deg))) == pytest.approx(ratio)
+
+
+def test_a_balanced_grip_pulls_the_thumb_against_the_fingers_at_the_rp_setting(rig):
+    """The fingers pull `effort` of their limit; the thumb's XM540 pulls 1x their
+    tension at RP 0/0 and 2x at 60/60 (at equal efforts it pulls 2.25x at any
+    setting), and the servos on the wire are sent those currents."""
+    gripper, _, _, _ = rig
+    spec, tendons = gripper.spec, {t.finger: t for t in gripper.drive.config.tendons}
+    k = {s.finger: s.torque_per_amp / tendons[s.finger].pulley_radius_m for s in spec.servos}
+
+    def tension(currents, finger):
+        return currents[finger] * k[finger]
+
+    equal = gripper.grip_currents(0.5, balanced=False)
+    assert tension(equal, 0) / tension(equal, 1) == pytest.approx(2.25, rel=0.01)
+    for rp_deg, ratio in (((0, 0), 1.0), ((60, 60), 2.0)):
+        currents = gripper.grip_currents(0.5, rp_rad=tuple(np.radians(rp_deg)))
+        assert currents[1] == currents[2] == pytest.approx(0.5 * tendons[1].current_limit_a)
+        assert tension(currents, 0) / tension(currents, 1) == pytest.approx(ratio)
+    measured = np.array([gripper.joint_state().h_c[rp_index(f)] for f in (1, 2)])
+    want = gripper.grip_currents(0.5, rp_rad=tuple(measured))
+    gripper.close(effort=0.5)
+    state = gripper.tendons()
+    assert state[0].current_a == pytest.approx(want[0], rel=0.05)
+    assert state[0].current_a < 0.5 * tendons[0].current_limit_a
 
 
 @pytest.mark.parametrize("rig", [{1: 2.0, 2: 2.0, 3: None}], indirect=True)
