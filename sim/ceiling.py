@@ -70,7 +70,7 @@ class CeilingSpec:
         }
 
 
-CEILING_VERSION = 2  # bump when the placement, the grip or the judgement changes
+CEILING_VERSION = 3  # bump when the placement, the grip or the judgement changes
 
 
 @dataclass

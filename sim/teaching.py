@@ -50,7 +50,7 @@ from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
-TEACHING_VERSION = 3  # bump when the scripted operator places, grips or records differently
+TEACHING_VERSION = 4  # bump when the scripted operator places, grips or records differently
 FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
 # m, open fingertips above the table at the lowest: the planner's clearance rule
 # with 1 mm to spare, so that every taught grasp meets the rule it teaches.
