@@ -77,7 +77,9 @@ def fingertip_position(
     return tip
 
 
-def closing_direction(finger: int, rp_rad: float = 0.0, spec: GripperSpec = DEFAULT_SPEC) -> np.ndarray:
+def closing_direction(
+    finger: int, rp_rad: float = 0.0, spec: GripperSpec = DEFAULT_SPEC
+) -> np.ndarray:
     """Unit vector in the palm plane along which `finger` pushes what it closes on
     (its frame's +x, towards the palm axis, turned by its RP joint): (2,)."""
     rp = rp_direction(finger) * rp_rad if finger in (1, 2) else 0.0

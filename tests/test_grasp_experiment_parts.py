@@ -157,7 +157,7 @@ def test_summary_counts_per_training_grasp_and_reasons():
     assert "estimated" in table and "2/3" in table and "no feasible grasp 1" in table
     head, *rows = table.splitlines()[:3]
     for row in rows:  # the overall rate sits under its heading, however wide it is
-        assert row[head.index("all"):].startswith(f"{s[row.split()[0]]['successes']}/")
+        assert row[head.index("all") :].startswith(f"{s[row.split()[0]]['successes']}/")
 
 
 def test_a_cached_demonstration_is_reused_only_while_its_file_is_the_one_indexed(tmp_path):

@@ -55,8 +55,10 @@ def test_close_stalls_on_the_object_and_locks_rp_joints(rig):
     assert all(abs(s.motor_rad) < 0.05 for s in gripper.tendons().values())
 
 
-@pytest.mark.parametrize(("rp_deg", "ratio"), [((0, 0), 1.0), ((30, 30), math.sqrt(3)),
-                                              ((60, 60), 2.0), ((90, 90), math.sqrt(3))])  # fmt: skip
+BALANCES = [((0, 0), 1.0), ((30, 30), math.sqrt(3)), ((60, 60), 2.0), ((90, 90), math.sqrt(3))]
+
+
+@pytest.mark.parametrize(("rp_deg", "ratio"), BALANCES)
 def test_thumb_balance_cancels_the_fingers_pull_along_its_line(rp_deg, ratio):
     assert thumb_balance(tuple(np.radians(rp_deg))) == pytest.approx(ratio)
 

@@ -26,7 +26,7 @@ def sim():
 def test_host_reads_joint_states_that_match_the_physics(sim):
     ends = sim.endpoints
     with Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal()) as g:
-        verdict = g.close(effort=0.4, timeout=5.0)
+        verdict = g.close(effort=0.4)  # the wait the command needs (Gripper.motion_timeout)
         assert set(verdict) == {0, 1, 2}
         truth = sim.true_joint_angles()
         js = g.joint_state()

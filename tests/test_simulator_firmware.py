@@ -19,7 +19,7 @@ def test_firmware_in_the_loop_reads_the_physics():
     with Simulator(SimOptions(scene="empty", firmware=True)) as sim:
         ends = sim.endpoints
         with Gripper.from_endpoints(ends, sensor_model=SensorModel.nominal()) as g:
-            g.close(effort=0.4, timeout=5.0)
+            g.close(effort=0.4)  # the wait the command needs (Gripper.motion_timeout)
             assert g.sensors.info is not None and g.sensors.info.fw_major == 1  # the firmware
             js = g.joint_state()
             truth = sim.true_joint_angles()
