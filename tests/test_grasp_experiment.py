@@ -22,10 +22,12 @@ OUTCOMES = {"held", "slipped", "dropped", "collision", "no feasible grasp", "app
 
 
 def test_one_demonstration_one_object_one_trial(tmp_path):
-    obj = parse_object_line("ycb:043_phillips_screwdriver")
+    # The plum envelope (grasp 4) on the cube: through the nominal sensor model the
+    # balanced marker pinch's (grasp 1) demonstration may touch none of its seen points.
+    obj = parse_object_line("ycb:077_rubiks_cube")
     config = ExperimentConfig(
         objects=[obj], poses=1, seed=0, models=("optimised",), workers=1,
-        work_dir=tmp_path, grasps=(1,), snapshots=1,
+        work_dir=tmp_path, grasps=(4,), snapshots=1,
         sensor_model="nominal",  # the calibration session has its own test
     )  # fmt: skip
     report = run_experiment(config, log=lambda _m: None)
@@ -46,7 +48,7 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
         assert "is reachable collision-free" in trial["message"], trial
     assert trial["seconds"]["plan"] > 0 and trial["seconds"]["total"] > trial["seconds"]["plan"]
     if trial["reason"] != "no feasible grasp":
-        assert trial["grasp_name"] == "grasp1"
+        assert trial["grasp_name"] == "grasp4"
         assert len(trial["snapshots"]) >= 1
 
     s = report["summary"]["optimised"]
@@ -63,7 +65,7 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     if trial["reason"] != "no feasible grasp":  # the physics runs once a grasp is chosen
         assert trial["achieved_rtf"] > 0
     (placed,) = report["ceiling"]
-    assert [t["grasps"] for t in placed["types"]] == [[1]]
+    assert [t["grasps"] for t in placed["types"]] == [[4]]
     assert placed["types"][0]["reason"] in OUTCOMES, placed
     assert report["hand_ceiling"]["object_poses"] == 1
     assert report["object_poses"][0]["ceiling_held_by"] == placed["held_by"]
