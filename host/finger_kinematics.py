@@ -93,8 +93,8 @@ def thumb_balance(rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC)
     tendon's pull maps to the same contact force on each): the fingers' closing
     directions projected on the opposite of the thumb's. 1 at RP 0/0 (the Y
     tripod: each finger at 120 degrees to the thumb), 1.73 at 30/30, 2 at 60/60
-    (both fingers face it). Never below 0.5: at the RP joints' range (0..90
-    degrees) it is at least 1."""
+    (both fingers face it). The angles count within the RP joints' range (a
+    reading a little past a stop is at the stop), where it is at least 1."""
     thumb = closing_direction(0, 0.0, spec)
-    push = sum(float(closing_direction(f, rp_rad[f - 1], spec) @ thumb) for f in (1, 2))
-    return max(-push, 0.5)
+    rp = np.clip(np.asarray(rp_rad, dtype=float), spec.rp.lower, spec.rp.upper)
+    return -sum(float(closing_direction(f, rp[f - 1], spec) @ thumb) for f in (1, 2))

@@ -63,6 +63,12 @@ def test_thumb_balance_cancels_the_fingers_pull_along_its_line(rp_deg, ratio):
     assert thumb_balance(tuple(np.radians(rp_deg))) == pytest.approx(ratio)
 
 
+def test_thumb_balance_reads_an_rp_angle_past_a_stop_as_the_stop():
+    assert thumb_balance(tuple(np.radians((-3, 95)))) == pytest.approx(
+        thumb_balance(tuple(np.radians((0, 90))))
+    )
+
+
 def test_a_balanced_grip_pulls_the_thumb_against_the_fingers_at_the_rp_setting(rig):
     """The fingers pull `effort` of their limit; the thumb's XM540 pulls 1x their
     tension at RP 0/0 and 2x at 60/60 (at equal efforts it pulls 2.25x at any

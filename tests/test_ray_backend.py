@@ -125,8 +125,8 @@ def test_a_small_experiment_on_ray_chooses_what_the_local_backend_chooses(tmp_pa
     trimesh.creation.box(extents=(0.05, 0.04, 0.10)).export(mesh)
     obj = parse_object_line(f"mesh {mesh} mass=0.12 name=brick")
     # Grasp 4, the plum envelope: with nominal sensors and the balanced grip, the
-    # marker pinch's (grasp 1) single-view demonstration leaves no link within
-    # 10 mm of its seen points, and there is no model to plan with.
+    # marker pinch's (grasp 1) single-view demonstration may leave no link within
+    # 10 mm of its seen points, and then there is no model to plan with.
     config = ExperimentConfig(
         objects=[obj], poses=1, seed=0, models=("optimised",), workers=2,
         work_dir=tmp_path / "work", grasps=(4,), snapshots=1, sensor_model="nominal",
