@@ -42,7 +42,11 @@ def _cmd_bench_decoder(args: argparse.Namespace) -> int:
 def _cmd_status(args: argparse.Namespace) -> int:
     from rpgrip.host.status import print_status
 
-    return print_status(sensor_port=args.sensor_port, servo_port=args.servo_port)
+    return print_status(
+        sensor_port=args.sensor_port,
+        servo_port=args.servo_port,
+        servo_latency_ms=args.servo_latency_ms,
+    )
 
 
 def _cmd_find_port(args: argparse.Namespace) -> int:
@@ -95,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     status = sub.add_parser("status", help="check a sensor board and servo bus")
     status.add_argument("--sensor-port", help="serial port of the sensor board")
     status.add_argument("--servo-port", help="serial port of the DYNAMIXEL bus")
+    status.add_argument(
+        "--servo-latency-ms",
+        type=float,
+        help="answer latency to allow the servos (default: the adapter's own; an emulated "
+        "bus gives its bus_latency_ms in its endpoints file)",
+    )
     status.set_defaults(func=_cmd_status)
 
     find = sub.add_parser("find-port", help="list serial ports and what is likely on them")

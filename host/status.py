@@ -30,7 +30,9 @@ def sensor_status(port: str, samples: int = 20) -> list[str]:
     return lines
 
 
-def print_status(sensor_port: str | None, servo_port: str | None) -> int:
+def print_status(
+    sensor_port: str | None, servo_port: str | None, servo_latency_ms: float | None = None
+) -> int:
     if not sensor_port and not servo_port:
         print("give --sensor-port and/or --servo-port (rpgrip find-port lists them)")
         return 2
@@ -40,6 +42,6 @@ def print_status(sensor_port: str | None, servo_port: str | None) -> int:
     if servo_port:
         from rpgrip.host.dynamixel.status import servo_status
 
-        for line in servo_status(servo_port):
+        for line in servo_status(servo_port, latency_ms=servo_latency_ms):
             print(line)
     return 0

@@ -52,7 +52,7 @@ IN_STEP_SPEED_SHARE = 0.6
 WALL_SLACK = 10.0  # a wait gives up when the servos' clock runs this much slower
 
 
-class _ServoClock:
+class ServoClock:
     """Seconds of the servos' time since the first reading, from the first
     servo's Realtime Tick (the tick wraps every 32.768 s; reads come every few
     ms, so each step between two reads is taken modulo the wrap)."""
@@ -285,7 +285,7 @@ class TendonDrive:
         simulator) ends the wait too.
         """
         wall_deadline = time.monotonic() + WALL_SLACK * timeout + 5.0
-        servo_clock = _ServoClock()
+        servo_clock = ServoClock()
         quiet = dict.fromkeys(self._last_goal, 0)
         quiet_since: dict[int, float] = {}
         verdict: dict[int, str] = {}

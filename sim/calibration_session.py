@@ -267,21 +267,26 @@ class _Session:
 
     def drive_and_sample(self, grip: int, command: Any, timeout: float, stall_samples: int,
                          stall_speed: float = 0.05, settle_reads: int = 5) -> None:  # fmt: skip
-        """Send the motor command, sample while the tendons move, then at the stall."""
-        from rpgrip.host.tendon_drive import MotionTimeout
+        """Send the motor command, sample while the tendons move, then at the stall.
+
+        `timeout` counts the servos' clock, as `TendonDrive.wait_settled` does, so a
+        simulation slowed by a busy machine is waited for as it runs."""
+        from rpgrip.host.tendon_drive import WALL_SLACK, MotionTimeout, ServoClock
 
         drive = self.gripper.drive
         drive.command(command)
-        deadline = time.monotonic() + timeout
+        servo_clock = ServoClock()
+        wall_deadline = time.monotonic() + WALL_SLACK * timeout + 5.0
         quiet = 0
         next_t = time.monotonic()
         while True:
-            speeds = [abs(t.velocity_rad_s) for t in self.gripper.tendons().values()]
+            tendons = self.gripper.tendons()
+            speeds = [abs(t.velocity_rad_s) for t in tendons.values()]
             quiet = quiet + 1 if max(speeds) < stall_speed else 0
             if quiet >= settle_reads:
                 break
-            if time.monotonic() > deadline:
-                raise MotionTimeout(f"tendons still moving after {timeout} s")
+            if servo_clock.seconds(tendons) > timeout or time.monotonic() > wall_deadline:
+                raise MotionTimeout(f"tendons still moving after {timeout} s of the servos' time")
             if time.monotonic() >= next_t:
                 self.sample(grip, stalled=False)
                 next_t += self.period

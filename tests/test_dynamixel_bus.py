@@ -432,7 +432,7 @@ def test_servo_status_lists_servos_and_faults(emu: DynamixelEmulator) -> None:
     from rpgrip.host.dynamixel.status import servo_status
 
     emu.raise_hardware_error(3, HardwareErrorBit.OVERLOAD)
-    lines = servo_status(emu.path, ids=[1, 2, 3, 4])
+    lines = servo_status(emu.path, ids=[1, 2, 3, 4], latency_ms=LATENCY_MS)
     assert "3 servo(s)" in lines[0]
     assert "id 1: XM540-W270 (1120)" in lines[1] and "hardware errors: none" in lines[1]
     assert "id 3: XM430-W350 (1020)" in lines[3] and "OVERLOAD" in lines[3]

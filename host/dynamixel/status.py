@@ -10,11 +10,20 @@ from rpgrip.host.dynamixel.protocol import OperatingMode
 from rpgrip.host.errors import RpgripError
 
 
-def servo_status(port: str, baud: int = 1_000_000, ids: Iterable[int] | None = None) -> list[str]:
+def servo_status(
+    port: str,
+    baud: int = 1_000_000,
+    ids: Iterable[int] | None = None,
+    *,
+    latency_ms: float | None = None,
+) -> list[str]:
     """One line per servo found (broadcast ping, or a ping of each of `ids`), for a
-    person checking wiring, IDs and faults; a servo that fails to answer is named."""
+    person checking wiring, IDs and faults; a servo that fails to answer is named.
+
+    `latency_ms`: the answer latency to allow (None: the adapter's own, detected);
+    an emulated bus names its own in its endpoints file."""
     lines = []
-    with DynamixelBus() as bus:
+    with DynamixelBus(latency_ms=latency_ms) as bus:
         bus.connect(port, baud)
         found = bus.scan(ids)
         lines.append(
