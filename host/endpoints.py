@@ -29,6 +29,11 @@ Fields:
   emulated bus shares the cores with the physics and other work and answers later
   than servos do. Absent (null): the adapter's own (1 ms on a tuned FTDI adapter).
   A timeout, never a delay: it does not slow a bus that answers at once.
+- `sensor_max_age_ms`: how old the newest joint-sensor sample may be before the
+  host refuses it as stale (`Gripper(max_sample_age=...)`), set by whoever runs
+  the sensor board: an emulated board (the firmware in simavr included) shares
+  the cores too. Absent (null): the SDK's 50 ms, for a real board streaming at
+  100 Hz or more.
 """
 
 from __future__ import annotations
@@ -51,7 +56,7 @@ class EndpointsError(FileFormatError):
 
 _REQUIRED = ("sensor_port", "servo_port")
 _OPTIONAL = ("arm_endpoint", "arm_kind", "camera_kind", "camera_endpoint", "cell",
-             "bus_latency_ms")  # fmt: skip
+             "bus_latency_ms", "sensor_max_age_ms")  # fmt: skip
 ARM_KINDS = ("socket", "sim")  # one driver: the arm wire protocol; "sim" says who serves it
 CAMERA_KINDS = ("sim", "realsense")
 
@@ -68,6 +73,7 @@ class Endpoints:
     camera_kind: str | None = None
     camera_endpoint: str | None = None
     cell: str | None = None
+    sensor_max_age_ms: float | None = None
 
     def __post_init__(self) -> None:
         for name in _REQUIRED:
@@ -88,14 +94,15 @@ class Endpoints:
             )
         if self.camera_kind == "sim" and self.camera_endpoint is None:
             raise EndpointsError("camera_kind 'sim' needs a camera_endpoint", "camera_endpoint")
-        latency = self.bus_latency_ms
-        if latency is not None:
-            ok = isinstance(latency, int | float) and not isinstance(latency, bool)
-            if not ok or not math.isfinite(latency) or not latency > 0:
+        for name in ("bus_latency_ms", "sensor_max_age_ms"):
+            ms = getattr(self, name)
+            if ms is None:
+                continue
+            ok = isinstance(ms, int | float) and not isinstance(ms, bool)
+            if not ok or not math.isfinite(ms) or not ms > 0:
                 raise EndpointsError(
-                    f"bus_latency_ms must be a positive number of milliseconds (or null), "
-                    f"got {latency!r}",
-                    "bus_latency_ms",
+                    f"{name} must be a positive number of milliseconds (or null), got {ms!r}",
+                    name,
                 )
 
     def to_dict(self) -> dict[str, Any]:
@@ -106,8 +113,9 @@ class Endpoints:
                 out[name] = getattr(self, name)
         if self.arm_kind != "socket":  # the default is left out
             out["arm_kind"] = self.arm_kind
-        if self.bus_latency_ms is not None:
-            out["bus_latency_ms"] = float(self.bus_latency_ms)
+        for name in ("bus_latency_ms", "sensor_max_age_ms"):
+            if getattr(self, name) is not None:
+                out[name] = float(getattr(self, name))
         return out
 
     @classmethod

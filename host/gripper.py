@@ -98,9 +98,12 @@ class Gripper:
     @classmethod
     def from_endpoints(cls, endpoints: str | Path | Endpoints, **kwargs: Any) -> Gripper:
         """A gripper on the ports of an endpoints file (`rpgrip sim`, `rpgrip emulate`,
-        or one written for the hardware), with the servo-bus latency the file gives;
-        `kwargs` as for `Gripper()` (sensor_model=..., drive=...)."""
+        or one written for the hardware), with the servo-bus latency and the sensor
+        samples' age limit the file gives; `kwargs` as for `Gripper()`
+        (sensor_model=..., drive=...)."""
         ends = endpoints if isinstance(endpoints, Endpoints) else Endpoints.load(endpoints)
+        if ends.sensor_max_age_ms is not None:
+            kwargs.setdefault("max_sample_age", ends.sensor_max_age_ms / 1000.0)
         return cls(ends.sensor_port, ends.servo_port, bus_latency_ms=ends.bus_latency_ms, **kwargs)
 
     # --- connection -------------------------------------------------------

@@ -25,6 +25,7 @@ from rpgrip.sim.devices.dynamixel_emulator import (
     EmulatedServo,
 )
 from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant
+from rpgrip.sim.devices.sensor_board import HOST_SENSOR_MAX_AGE_MS
 
 
 def gripper_bus(
@@ -83,7 +84,10 @@ def emulated_gripper(firmware: bool = False) -> Iterator[Endpoints]:
     with bus, board:
         board.set_voltages(list(DEFAULT_SPEC.sensor_zero_mv))  # every joint at 0
         yield Endpoints(
-            sensor_port=board.port, servo_port=bus.path, bus_latency_ms=HOST_BUS_LATENCY_MS
+            sensor_port=board.port,
+            servo_port=bus.path,
+            bus_latency_ms=HOST_BUS_LATENCY_MS,
+            sensor_max_age_ms=HOST_SENSOR_MAX_AGE_MS,
         )
 
 

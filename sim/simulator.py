@@ -48,6 +48,7 @@ from rpgrip.sim.devices.dynamixel_emulator import (
     DynamixelEmulator,
     EmulatedServo,
 )
+from rpgrip.sim.devices.sensor_board import HOST_SENSOR_MAX_AGE_MS
 from rpgrip.sim.gripper_physics import GripperPhysics, PybulletTendonPlant
 from rpgrip.sim.loop import PhysicsLoop
 from rpgrip.sim.objects import ObjectSpec
@@ -212,6 +213,7 @@ class Simulator:
             camera_endpoint=camera_endpoint,
             cell=o.cell,
             bus_latency_ms=HOST_BUS_LATENCY_MS,
+            sensor_max_age_ms=HOST_SENSOR_MAX_AGE_MS,
         )
         return self._endpoints
 

@@ -55,6 +55,13 @@ FIRMWARE_VERSION = (0, 1, 0)
 DEFAULT_CONFIG = Config(rate_hz=100, cutoff_dhz=100, channel_mask=0xFF)
 IDLE_WAIT_S = 0.01  # s, the longest the board sleeps (stop and reset requests wait this long)
 HOST_CLOSED_POLL_S = 0.002  # s, its poll while the host's side of the port is closed
+# How old a sample the host should accept from an emulated board (the endpoints
+# file's sensor_max_age_ms; `rpgrip emulate` and `rpgrip sim` write it): a
+# limit, not a delay. This board, or the firmware in simavr, shares the cores
+# with the physics and other trials, and a loaded 2-core machine has held its
+# stream back past the SDK's 50 ms (54 ms seen in `make demo`), which a real
+# board at 100 Hz does not do.
+HOST_SENSOR_MAX_AGE_MS = 200.0
 
 # Pin voltages in millivolts at a time in seconds: the plant seam the
 # pybullet simulator fills with joint angles turned into sensor voltages.
