@@ -13,6 +13,8 @@ arm + gripper must agree with it (a test checks that once both exist).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 from rpgrip.host.spec import (
@@ -85,6 +87,21 @@ def closing_direction(
     rp = rp_direction(finger) * rp_rad if finger in (1, 2) else 0.0
     a = spec.finger_angles[finger] + np.pi + rp
     return np.array([np.cos(a), np.sin(a)])
+
+
+def fingers_oppose(
+    fingers: Iterable[int], rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC
+) -> bool:
+    """Whether two of `fingers` close against each other at this RP setting: their
+    closing directions more than 90 degrees apart. The thumb and either finger
+    always do; the two RP fingers only below RP 15/15 (120 degrees apart at 0/0,
+    60 at 30/30, side by side at 60/60, where without the thumb nothing holds the
+    object against them)."""
+    rp = np.clip(np.asarray(rp_rad, dtype=float), spec.rp.lower, spec.rp.upper)
+    dirs = [
+        closing_direction(f, rp[f - 1] if f in (1, 2) else 0.0, spec) for f in sorted(set(fingers))
+    ]
+    return any(float(a @ b) < 0.0 for i, a in enumerate(dirs) for b in dirs[i + 1 :])
 
 
 def thumb_balance(rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC) -> float:

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
+from rpgrip.host.finger_kinematics import fingers_oppose
 from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_JOINTS, N_RP, GripperSpec
 from rpgrip.planner.collision_model import SoftCollisionModel
@@ -295,6 +296,7 @@ def learn_model(
     radius: float = DEFAULT_RADIUS,
     skip_no_contact: bool = False,
     min_fingers: int = 1,
+    opposition: bool = False,
     support_height: float | None = None,
     views: int | None = None,
 ) -> tuple[GraspModel, list[KinaestheticResult]]:
@@ -309,6 +311,10 @@ def learn_model(
     min_fingers: a demonstration with contact models on fewer fingers is refused
     (NoContactError; skipped with skip_no_contact). The paper sets no such rule
     (1); the experiment asks for opposition (`OPPOSITION_FINGERS`).
+    opposition: refuse (or skip) a demonstration unless two of the fingers with
+    contact models close against each other at its RP setting
+    (`finger_kinematics.fingers_oppose`): the two RP fingers side by side at RP
+    60/60 hold nothing without the thumb.
     support_height: the world height of the surface the demonstrated objects stood
     on (normal +z); each grasp then keeps its demonstration's enclosure depth
     (`rpgrip.planner.enclosure`), which planning with a support holds it to.
@@ -357,9 +363,19 @@ def learn_model(
             depth = demonstration_enclosure(d.cloud, h_w, plane=plane, spec=spec)
             grasp = dataclasses.replace(grasp, enclosure=depth)
         fingers = {m.name.split("_")[0] for m in grasp.contacts.models if m.name != "palm"}
+        links = ", ".join(m.name for m in grasp.contacts.models)
+        reason = ""
         if len(fingers) < min_fingers:
-            links = ", ".join(m.name for m in grasp.contacts.models)
             reason = f"contact models on {len(fingers)} finger(s) only ({links}): no opposition"
+        elif opposition and not fingers_oppose(
+            [int(f[1:]) for f in fingers], (float(h_c[0]), float(h_c[1])), spec
+        ):
+            rp = ", ".join(f"{np.degrees(a):.0f}" for a in h_c[:N_RP])
+            reason = (
+                f"contact models on fingers that close side by side at RP {rp} deg "
+                f"({links}): no opposition"
+            )
+        if reason:
             if not skip_no_contact:
                 raise NoContactError(f"{name}: {reason}")
             skipped.append({"name": name, "object": d.object_name, "reason": reason})
@@ -385,6 +401,7 @@ def learn_model(
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "skipped": skipped,
         "min_fingers": int(min_fingers),
+        "opposition": bool(opposition),
         "support_height": None if support_height is None else float(support_height),
         "views": views,
     }

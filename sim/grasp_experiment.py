@@ -508,8 +508,8 @@ def learn_models(
         model, _ = learn_model(
             demos, optimise=m == "optimised", seed=config.seed, names=names, files=paths,
             report_dir=config.work_dir / "kinaesthetic" if m == "optimised" else None,
-            skip_no_contact=True, min_fingers=OPPOSITION_FINGERS, support_height=TABLE_TOP_Z,
-            views=config.training_views,
+            skip_no_contact=True, min_fingers=OPPOSITION_FINGERS, opposition=True,
+            support_height=TABLE_TOP_Z, views=config.training_views,
         )  # fmt: skip
         for k in model.learner.get("skipped", []):
             log(f"  {m}: {k['name']} left out: {k['reason']}")

@@ -14,7 +14,7 @@ from rpgrip.host.dynamixel.protocol import HardwareErrorBit
 from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.errors import CommTimeout, HardwareError
 from rpgrip.host.files import FileFormatError
-from rpgrip.host.finger_kinematics import thumb_balance
+from rpgrip.host.finger_kinematics import fingers_oppose, thumb_balance
 from rpgrip.host.gripper import Gripper, RPNotLocked, UnsafeCommand
 from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.sensor_model import SensorModel
@@ -67,6 +67,18 @@ def test_thumb_balance_reads_an_rp_angle_past_a_stop_as_the_stop():
     assert thumb_balance(tuple(np.radians((-3, 95)))) == pytest.approx(
         thumb_balance(tuple(np.radians((0, 90))))
     )
+
+
+def test_which_fingers_close_against_each_other():
+    """The thumb opposes either finger at any RP setting; the two RP fingers each
+    other only while their closing lines are more than 90 degrees apart."""
+    for rp in (0, 30, 60, 90):
+        assert fingers_oppose([0, 1], tuple(np.radians((rp, rp))))
+        assert fingers_oppose([2, 0], tuple(np.radians((rp, rp))))
+    assert fingers_oppose([1, 2], (0.0, 0.0))  # the Y tripod: 120 degrees apart
+    assert not fingers_oppose([1, 2], tuple(np.radians((30, 30))))  # 60 apart
+    assert not fingers_oppose([1, 2], tuple(np.radians((60, 60))))  # side by side
+    assert not fingers_oppose([0], (0.0, 0.0)) and not fingers_oppose([], (0.0, 0.0))
 
 
 def test_a_balanced_grip_pulls_the_thumb_against_the_fingers_at_the_rp_setting(rig):

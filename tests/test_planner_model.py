@@ -36,6 +36,42 @@ def model() -> GraspModel:
     return learn_model([_demo()], optimise=False, files=["demo.npz"])[0]
 
 
+def _fingertips_demo(rp_deg: float) -> Demonstration:
+    """Two small balls, one against each RP finger's fingertip pad (none at the
+    thumb), with the fingers open and turned to `rp_deg`."""
+    from rpgrip.planner.hand import HandModel
+
+    hand = HandModel.from_spec()
+    h_c = np.zeros(14)
+    h_c[:2] = np.radians(rp_deg)
+    h_c[2:] = 0.0
+    links = hand.world_link_poses(np.eye(4)[None], h_c[None])[0]
+    rng = np.random.default_rng(1)
+    balls = []
+    for name in ("f1_l4", "f2_l4"):
+        k = hand.link_index(name)
+        pad = hand.centres[k] + np.array([hand.half_extents[k][0] + 0.008, 0.0, 0.0])
+        centre = links[k][:3, :3] @ pad + links[k][:3, 3]
+        d = rng.normal(size=(3000, 3))
+        balls.append(centre + 0.008 * d / np.linalg.norm(d, axis=1, keepdims=True))
+    return Demonstration(np.vstack(balls), CAMERA, np.eye(4), h_c, MOTOR, "two balls")
+
+
+def test_opposition_refuses_fingers_that_close_side_by_side() -> None:
+    """Contact models on both RP fingers and not the thumb hold at RP 0/0 (they
+    close 120 degrees apart) but not at 60/60 (side by side): with `opposition`
+    that demonstration is left out, and the reason says why."""
+    for rp in (0.0, 60.0):
+        model, _ = learn_model([_fingertips_demo(rp)], optimise=False)
+        fingers = {m.name[:2] for m in model.grasps[0].contacts.models}
+        assert fingers == {"f1", "f2"}, (rp, fingers)
+    kept, _ = learn_model([_fingertips_demo(0.0)], optimise=False, min_fingers=2, opposition=True)
+    assert kept.learner["opposition"] is True and not kept.learner["skipped"]
+    with pytest.raises(ModelError, match="side by side at RP 60, 60"):
+        learn_model([_fingertips_demo(60.0)], optimise=False, skip_no_contact=True,
+                    min_fingers=2, opposition=True)  # fmt: skip
+
+
 def test_round_trip_gives_the_same_densities(model: GraspModel, tmp_path: Path) -> None:
     path = model.save(tmp_path / "sub" / "model.npz")
     assert [p.name for p in path.parent.iterdir()] == ["model.npz"]  # no temporary left
