@@ -130,6 +130,21 @@ class EnclosureCheck:
             out[s : s + step] = self._depth(hw[s : s + step])
         return out.reshape(lead)
 
+    def between(self, h_w: ArrayLike) -> NDArray[np.bool_]:
+        """Whether some seen point lies between the open fingers (in the cylinder of
+        the finger bases, short of the fingertips) at wrist poses h_w (..., 4, 4)."""
+        hw = np.asarray(h_w, dtype=np.float64)
+        lead = hw.shape[:-2]
+        hw = hw.reshape(-1, 4, 4)
+        out = np.empty(hw.shape[0], dtype=bool)
+        step = max(1, _CHUNK_POINTS // self.points.shape[0])
+        for s in range(0, hw.shape[0], step):
+            local = self._local(hw[s : s + step])
+            x, y, z = local[..., 0], local[..., 1], local[..., 2]
+            inside = (x * x + y * y <= self.radius**2) & (z > 0.0) & (z < self.reach)
+            out[s : s + step] = inside.any(axis=1)
+        return out.reshape(lead)
+
     def intrusion(self, h_w: ArrayLike, h_c: ArrayLike) -> FloatArray:
         """Sweep intrusion (m, >= 0) of the open hand coming in along its axis to
         wrist poses h_w (..., 4, 4) at the RP setting of h_c (..., 14) -> (...)."""

@@ -392,10 +392,10 @@ def generate_grasps(
     (successive halving: hopeless samples stop costing steps); None: off.
     enclosure: the object cloud's check; then a sample is returned only if its open
     hand's approach cuts the seen surface at most `enclosure.max_intrusion`, it
-    ends at least `enclosure.min_clearance` above the support and,
-    for a grasp that learned an enclosure depth, it reaches that depth less
-    `enclosure_tolerance` (m): one that meets the rule may not anneal out of it,
-    and in every ranking one that does not comes after all that do (a
+    ends at least `enclosure.min_clearance` above the support, some seen point
+    lies between its fingers and, for a grasp that learned an enclosure depth,
+    it reaches that depth less `enclosure_tolerance` (m): one that meets the
+    rule may not anneal out of it, and in every ranking one that does not comes after all that do (a
     constraint, like arm reach: eq. 6's values are unchanged).
     """
     if not grasps:
@@ -484,6 +484,9 @@ def generate_grasps(
             return np.ones(gi.shape[0], dtype=bool)
         out = enclosure.intrusion(poses, cfg) <= enclosure.max_intrusion
         out &= enclosure.clearance(poses, cfg) >= enclosure.min_clearance
+        # A grasp with no depth of its own still takes the object between its
+        # fingers: a pose with no seen point there closes beside the object.
+        out[out] = enclosure.between(poses[out])
         deep = np.isfinite(need[gi]) & out
         if deep.any():
             out[deep] = enclosure.depth(poses[deep]) >= need[gi[deep]]

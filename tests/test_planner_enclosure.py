@@ -179,6 +179,20 @@ def test_a_grasp_without_a_depth_is_held_to_the_approach_only() -> None:
     assert rep_free.enclosing == -1
 
 
+def test_a_grasp_without_a_depth_still_takes_the_object_between_its_fingers() -> None:
+    """With no seen point between the fingers anywhere the contacts fit, a grasp
+    with no depth of its own is not returned either: it would close beside the
+    object (a rim pinch whose demonstration left no point under the palm)."""
+    hand = HandModel.from_spec()
+    cloud = ellipsoid_cloud(20000)
+    feats = compute_features(cloud, CAMERA)
+    plain = learn_grasp(feats, np.eye(4), np.zeros(14), hand, MOTOR, name="thumb-pad")
+    assert plain.enclosure is None
+    far = EnclosureCheck(cloud + np.array([0.5, 0.0, 0.0]))  # the seen points: elsewhere
+    with pytest.raises(NoFeasibleGraspError, match="as deep"):
+        generate_grasps([plain], feats, hand, np.random.default_rng(3), enclosure=far, **FAST)
+
+
 def test_sweep_intrusion_of_the_open_fingers() -> None:
     """Coming down centred on a ball narrower than the open hand touches nothing;
     one wider than the finger circle is cut into; moved so a finger comes down on
