@@ -14,7 +14,13 @@ from rpgrip.host.gripper import Gripper
 from rpgrip.host.sensor_model import SensorModel
 from rpgrip.host.spec import SENSOR_JOINTS
 from rpgrip.host.status import print_status
-from rpgrip.sim.simulator import HOME_Q, HOST_BUS_LATENCY_MS, SimOptions, Simulator
+from rpgrip.sim.simulator import (
+    HOME_Q,
+    HOST_BUS_LATENCY_MS,
+    HOST_SENSOR_MAX_AGE_MS,
+    SimOptions,
+    Simulator,
+)
 
 
 @pytest.fixture(scope="module")
@@ -58,9 +64,11 @@ def test_snapshot_shows_something(sim, tmp_path):
 def test_sim_process_serves_rpgrip_status(tmp_path):
     with rpgrip_endpoints("sim", tmp_path / "e.json") as ends:
         assert set(ends) == {"sensor_port", "servo_port", "arm_endpoint", "arm_kind",
-                             "camera_kind", "camera_endpoint", "bus_latency_ms"}  # fmt: skip
+                             "camera_kind", "camera_endpoint", "bus_latency_ms",
+                             "sensor_max_age_ms"}  # fmt: skip
         loaded = Endpoints.load(tmp_path / "e.json")
         assert loaded.bus_latency_ms == HOST_BUS_LATENCY_MS
+        assert loaded.sensor_max_age_ms == HOST_SENSOR_MAX_AGE_MS
         assert (loaded.arm_kind, loaded.camera_kind) == ("sim", "sim")
         # The camera over its endpoint: each capture a new image, world frame.
         with SimCamera(ends["camera_endpoint"]) as camera:
@@ -74,7 +82,7 @@ def test_sim_process_serves_rpgrip_status(tmp_path):
             assert np.median(np.abs(shot.points[:, 2])) < 0.02
         assert second.stamp >= first.stamp and second.received > first.received
         assert not np.array_equal(first.points, second.points)  # fresh depth noise
-        assert print_status(ends["sensor_port"], ends["servo_port"]) == 0
+        assert print_status(ends["sensor_port"], ends["servo_port"], loaded.bus_latency_ms) == 0
         with SimArmDriver(ends["arm_endpoint"]) as arm:
             q0 = arm.joint_state().q
             t = np.linspace(0.0, 1.0, 20)
