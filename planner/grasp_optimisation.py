@@ -395,8 +395,8 @@ def generate_grasps(
     ends at least `enclosure.min_clearance` above the support, some seen point
     lies between its fingers and, for a grasp that learned an enclosure depth,
     it reaches that depth less `enclosure_tolerance` (m): one that meets the
-    rule may not anneal out of it, and in every ranking one that does not comes after all that do (a
-    constraint, like arm reach: eq. 6's values are unchanged).
+    rule may not anneal out of it, and in every ranking one that does not comes
+    after all that do (a constraint, like arm reach: eq. 6's values are unchanged).
     """
     if not grasps:
         raise GraspOptimisationError("no trained grasps given")

@@ -372,8 +372,8 @@ def learn_model(
         ):
             rp = ", ".join(f"{np.degrees(a):.0f}" for a in h_c[:N_RP])
             reason = (
-                f"contact models on fingers that close side by side at RP {rp} deg "
-                f"({links}): no opposition"
+                f"contact models on fingers that do not close against each other at RP "
+                f"{rp} deg ({links}): no opposition"
             )
         if reason:
             if not skip_no_contact:

@@ -67,7 +67,7 @@ def test_opposition_refuses_fingers_that_close_side_by_side() -> None:
         assert fingers == {"f1", "f2"}, (rp, fingers)
     kept, _ = learn_model([_fingertips_demo(0.0)], optimise=False, min_fingers=2, opposition=True)
     assert kept.learner["opposition"] is True and not kept.learner["skipped"]
-    with pytest.raises(ModelError, match="side by side at RP 60, 60"):
+    with pytest.raises(ModelError, match="do not close against each other at RP 60, 60"):
         learn_model([_fingertips_demo(60.0)], optimise=False, skip_no_contact=True,
                     min_fingers=2, opposition=True)  # fmt: skip
 
