@@ -89,6 +89,12 @@ def closing_direction(
     return np.array([np.cos(a), np.sin(a)])
 
 
+def _rp_in_range(rp_rad: tuple[float, float], spec: GripperSpec) -> np.ndarray:
+    """The RP angles within the joints' range: a reading a little past a stop is
+    at the stop."""
+    return np.asarray(np.clip(np.asarray(rp_rad, dtype=float), spec.rp.lower, spec.rp.upper))
+
+
 def fingers_oppose(
     fingers: Iterable[int], rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC
 ) -> bool:
@@ -97,7 +103,7 @@ def fingers_oppose(
     always do; the two RP fingers only below RP 15/15 (120 degrees apart at 0/0,
     60 at 30/30, side by side at 60/60, where without the thumb nothing holds the
     object against them)."""
-    rp = np.clip(np.asarray(rp_rad, dtype=float), spec.rp.lower, spec.rp.upper)
+    rp = _rp_in_range(rp_rad, spec)
     dirs = [
         closing_direction(f, rp[f - 1] if f in (1, 2) else 0.0, spec) for f in sorted(set(fingers))
     ]
@@ -113,5 +119,5 @@ def thumb_balance(rp_rad: tuple[float, float], spec: GripperSpec = DEFAULT_SPEC)
     (both fingers face it). The angles count within the RP joints' range (a
     reading a little past a stop is at the stop), where it is at least 1."""
     thumb = closing_direction(0, 0.0, spec)
-    rp = np.clip(np.asarray(rp_rad, dtype=float), spec.rp.lower, spec.rp.upper)
+    rp = _rp_in_range(rp_rad, spec)
     return -sum(float(closing_direction(f, rp[f - 1], spec) @ thumb) for f in (1, 2))

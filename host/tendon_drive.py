@@ -69,6 +69,12 @@ class ServoClock:
         return self._ms / 1000.0
 
 
+def wall_budget(timeout: float) -> float:
+    """The wall-clock seconds after which a wait of `timeout` s of the servos' time
+    gives up: the servos' clock has fallen `WALL_SLACK` times behind."""
+    return WALL_SLACK * timeout + 5.0
+
+
 class MotionTimeout(RpgripError):
     """A motion did not finish (reach its goal or stall) in time."""
 
@@ -284,7 +290,8 @@ class TendonDrive:
         that falls behind the wall clock more than `WALL_SLACK` times (a stalled
         simulator) ends the wait too.
         """
-        wall_deadline = time.monotonic() + WALL_SLACK * timeout + 5.0
+        budget = wall_budget(timeout)
+        give_up = time.monotonic() + budget
         servo_clock = ServoClock()
         quiet = dict.fromkeys(self._last_goal, 0)
         quiet_since: dict[int, float] = {}
@@ -315,11 +322,11 @@ class TendonDrive:
             if now > timeout:
                 moving = sorted(set(self._last_goal) - set(verdict))
                 raise MotionTimeout(f"tendons of fingers {moving} still moving after {timeout} s")
-            if time.monotonic() > wall_deadline:
+            if time.monotonic() > give_up:
                 moving = sorted(set(self._last_goal) - set(verdict))
                 raise ServoClockStalled(
                     f"tendons of fingers {moving} not settled: the servos' clock advanced "
-                    f"{now:.2f} s while {WALL_SLACK * timeout + 5.0:.0f} s passed (is the "
+                    f"{now:.2f} s while {budget:.0f} s passed (is the "
                     "simulator running?)"
                 )
             time.sleep(POLL_S)  # pace the bus; the condition above is what ends the wait

@@ -362,14 +362,13 @@ def learn_model(
             plane = ((0.0, 0.0, float(support_height)), (0.0, 0.0, 1.0))
             depth = demonstration_enclosure(d.cloud, h_w, plane=plane, spec=spec)
             grasp = dataclasses.replace(grasp, enclosure=depth)
-        fingers = {m.name.split("_")[0] for m in grasp.contacts.models if m.name != "palm"}
+        # Finger numbers of the links with contact models ("f1_l4" -> 1; not the palm).
+        fingers = {int(m.name[1]) for m in grasp.contacts.models if m.name != "palm"}
         links = ", ".join(m.name for m in grasp.contacts.models)
         reason = ""
         if len(fingers) < min_fingers:
             reason = f"contact models on {len(fingers)} finger(s) only ({links}): no opposition"
-        elif opposition and not fingers_oppose(
-            [int(f[1:]) for f in fingers], (float(h_c[0]), float(h_c[1])), spec
-        ):
+        elif opposition and not fingers_oppose(fingers, (float(h_c[0]), float(h_c[1])), spec):
             rp = ", ".join(f"{np.degrees(a):.0f}" for a in h_c[:N_RP])
             reason = (
                 f"contact models on fingers that do not close against each other at RP "

@@ -271,12 +271,17 @@ class _Session:
 
         `timeout` counts the servos' clock, as `TendonDrive.wait_settled` does, so a
         simulation slowed by a busy machine is waited for as it runs."""
-        from rpgrip.host.tendon_drive import WALL_SLACK, MotionTimeout, ServoClock
+        from rpgrip.host.tendon_drive import (
+            MotionTimeout,
+            ServoClock,
+            ServoClockStalled,
+            wall_budget,
+        )
 
         drive = self.gripper.drive
         drive.command(command)
         servo_clock = ServoClock()
-        wall_deadline = time.monotonic() + WALL_SLACK * timeout + 5.0
+        give_up = time.monotonic() + wall_budget(timeout)
         quiet = 0
         next_t = time.monotonic()
         while True:
@@ -285,8 +290,13 @@ class _Session:
             quiet = quiet + 1 if max(speeds) < stall_speed else 0
             if quiet >= settle_reads:
                 break
-            if servo_clock.seconds(tendons) > timeout or time.monotonic() > wall_deadline:
+            if servo_clock.seconds(tendons) > timeout:
                 raise MotionTimeout(f"tendons still moving after {timeout} s of the servos' time")
+            if time.monotonic() > give_up:
+                raise ServoClockStalled(
+                    f"the servos' clock stood still for {timeout} s of motion (is the "
+                    "simulator running?)"
+                )
             if time.monotonic() >= next_t:
                 self.sample(grip, stalled=False)
                 next_t += self.period
