@@ -44,6 +44,11 @@ from rpgrip.sim.json_server import JsonLineServer
 log = logging.getLogger(__name__)
 
 MAX_WAIT_S = 5.0
+# Wall seconds without a physics step after which the server says the simulation
+# stalled. The loop shares its process (and the GIL) with the host SDK: a trial's
+# main thread importing a module late held it for 1.2 s on a loaded 2-core machine
+# (a "device error" in ~1 trial in 10 at 1.0 s). A dead loop is still reported.
+STALL_AFTER_S = 5.0
 _DONE_EPS = 1e-9
 
 
@@ -145,7 +150,7 @@ class ArmServer(JsonLineServer):
         path: str | None = None,
         start_tolerance: float = 0.05,
         path_tolerance: float | None = 0.2,
-        stall_after: float | None = 1.0,
+        stall_after: float | None = STALL_AFTER_S,
         held: Callable[[], bool] = lambda: False,
     ) -> None:
         self._backend = backend

@@ -28,6 +28,7 @@ def _import_pybullet_quietly() -> None:
 
 _import_pybullet_quietly()
 
+import matplotlib.image  # noqa: E402, F401  (snapshots' PNGs: ~1 s to import)
 import numpy  # noqa: E402, F401
 import pinocchio  # noqa: E402, F401
 

@@ -41,7 +41,7 @@ from rpgrip.host.endpoints import Endpoints
 from rpgrip.host.spec import DEFAULT_SPEC, GripperSpec
 from rpgrip.host.urdf import write_arm_gripper_urdf
 from rpgrip.sim.arm_server import ArmServer, PybulletArmBackend
-from rpgrip.sim.camera import CameraNoise
+from rpgrip.sim.camera import CameraNoise, save_png
 from rpgrip.sim.camera_server import CameraServer
 from rpgrip.sim.devices.dynamixel_emulator import (
     HOST_BUS_LATENCY_MS,
@@ -385,13 +385,13 @@ class Simulator:
 
     def snapshot(self, path: str | Path) -> Path:
         """A PNG of the gripper, the arm and the objects, seen from the front left."""
-        with self.locked() as world:
+        with self._held_for_a_look() as world:
             palm = np.array(p.getLinkState(self.robot, self.physics_link("palm"),
                                            physicsClientId=world.client)[4])  # fmt: skip
             target = (palm + np.array([0.0, 0.0, -0.14])).tolist()
             eye = (palm + np.array([0.28, -0.3, 0.09])).tolist()  # inside the cage
-            world.snapshot(path, eye=tuple(eye), target=tuple(target))
-        return Path(path)
+            image = world.snapshot(eye=tuple(eye), target=tuple(target))
+        return save_png(path, image)
 
     def snapshot_object(self, path: str | Path, name: str) -> Path:
         """A PNG of an object and the hand around it, from the front right at a
@@ -399,9 +399,22 @@ class Simulator:
         c = self.object_centre(name)
         eye = (float(c[0]) + 0.25, float(c[1]) - 0.25, float(c[2]) + 0.12)
         target = (float(c[0]), float(c[1]), float(c[2]) + 0.03)
-        with self.locked() as world:
-            world.snapshot(path, eye=eye, target=target)
-        return Path(path)
+        with self._held_for_a_look() as world:
+            image = world.snapshot(eye=eye, target=target)
+        return save_png(path, image)
+
+    @contextlib.contextmanager
+    def _held_for_a_look(self) -> Iterator[World]:
+        """The world for a render, the physics held on purpose meanwhile: a snapshot
+        takes a tenth of a second or more, which the endpoints must not read as a
+        stalled simulation (the arm server's `stall_after`), and the PNG is written
+        after the physics steps again."""
+        if self.loop is None:
+            with self.locked() as world:
+                yield world
+            return
+        with self.held(), self.locked() as world:
+            yield world
 
     def physics_link(self, name: str) -> int:
         """pybullet link index of a named link of the arm + gripper."""

@@ -61,6 +61,22 @@ def test_snapshot_shows_something(sim, tmp_path):
     assert np.std(image[..., :3]) > 0.05  # not a blank frame
 
 
+def test_a_snapshot_holds_the_physics_while_it_renders(sim, tmp_path, monkeypatch):
+    """A render takes a tenth of a second or more: held on purpose, it is not a
+    stalled simulation to the endpoints; the physics steps again afterwards."""
+    world = sim.world
+    render, seen = world.snapshot, []
+
+    def watched(*args, **kw):
+        seen.append(sim.loop.paused)
+        return render(*args, **kw)
+
+    monkeypatch.setattr(world, "snapshot", watched)
+    sim.snapshot(tmp_path / "object.png")
+    assert seen == [True] and not sim.loop.paused
+    assert (tmp_path / "object.png").stat().st_size > 0
+
+
 def test_sim_process_serves_rpgrip_status(tmp_path):
     with rpgrip_endpoints("sim", tmp_path / "e.json") as ends:
         assert set(ends) == {"sensor_port", "servo_port", "arm_endpoint", "arm_kind",
