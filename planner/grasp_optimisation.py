@@ -88,12 +88,13 @@ DEFAULT_QUERY_KERNELS = 2000  # per link (FACTS: 5k-15k; fewer keeps a query fas
 # of poses near the density (measured on the tests' object), 3-5x faster.
 DEFAULT_CUTOFF = 4.0
 DEFAULT_SAMPLES = 1000  # samples annealed (Golem: 10k-50k; fewer here, numpy on one core)
-# Seeds drawn and screened by their contact and configuration terms alone (no
-# collision or enclosure test: a tenth of an annealing step's cost per seed); the
-# best DEFAULT_SAMPLES of them, the same share of every grasp's, are annealed. A
-# seed puts one link on a kernel and lands the others where h_c puts them, so most
-# seeds miss: with 1000 seeds and no screen, the racquetball envelope was not found
-# on its own training cloud (best -13 nats against 30 at the demonstrated pose).
+# Seeds drawn and screened by their contact and configuration terms (no collision
+# term: a tenth of an annealing step's cost per seed), the enclosure rule checked
+# on a shortlist only; the best DEFAULT_SAMPLES, the same share of every grasp's,
+# are annealed. A seed puts one link on a kernel and lands the others where h_c
+# puts them, so most seeds miss: with 1000 seeds and no screen, the racquetball
+# envelope was not found on its own training cloud (-13 nats against 30 at the
+# demonstrated pose).
 DEFAULT_SEED_POOL = 8000
 SCREEN_NEAREST = 8  # kernels per link term in the screen (a lower bound of log Q_i)
 # Ranked candidates of one grasp closer than this are one option: the top K
@@ -356,8 +357,8 @@ class _Objective:
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(total, contact, config, collision) per sample (M,); total is the score
         (the contact term per modelled link, module docstring). With `reject_below`
-        (M,), samples whose contact + config is already below it (the collision
-        term is <= 0) get collision -inf instead of being evaluated: the
+        (M,), samples whose score without the collision term is already below it
+        (that term is <= 0) get collision -inf instead of being evaluated: the
         optimiser would reject them anyway (half of the objective's time)."""
         m = g.shape[0]
         links = self.hand.world_link_poses(h_w, h_c)  # (M, L, 4, 4)
@@ -463,8 +464,9 @@ def generate_grasps(
     a SoftCollisionModel uses that one, False/None leaves the term out.
     feasible(h_w) -> bool filters the ranked candidates (arm reach, scene);
     `report` (if given) is filled with per-stage figures. seed_pool: seeds drawn,
-    of which the best n_samples by contact + configuration, the same share of each
-    grasp's, are annealed (at most n_samples: all are). halve_every: in every
+    of which n_samples are annealed, the same share of each grasp's: the best by
+    contact + configuration, those meeting the enclosure rule first (a pool of at
+    most n_samples: all of them). halve_every: in every
     stage but the last, after each `halve_every` steps only the better half (by
     the best state reached) goes on, never fewer than the stage keeps at its end
     (successive halving: hopeless samples stop costing steps); None: off.
