@@ -191,8 +191,9 @@ def test_ranked_candidates_are_distinct_options(
 def test_seeds_are_screened_to_the_best_of_a_larger_pool(
     features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
 ) -> None:
-    """With no annealing steps the result is the seeds themselves: the best of
-    4000 screened by contact and configuration beats the best of 100 drawn."""
+    """With no annealing steps the result is the seeds themselves: 100 screened
+    from 4000 by contact and configuration start far better than 100 drawn (their
+    median), and the best of them is no worse."""
     few, screened = OptimisationReport(), OptimisationReport()
     kw = dict(n_samples=100, stages=1, steps=0, query_kernels=1500, top_k=3)
     a = generate_grasps([grasp], features, hand, np.random.default_rng(8), seed_pool=100,

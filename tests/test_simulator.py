@@ -72,9 +72,9 @@ def test_a_snapshot_holds_the_physics_while_it_renders(sim, tmp_path, monkeypatc
         return render(*args, **kw)
 
     monkeypatch.setattr(world, "snapshot", watched)
-    sim.snapshot(tmp_path / "object.png")
+    sim.snapshot(tmp_path / "held.png")
     assert seen == [True] and not sim.loop.paused
-    assert (tmp_path / "object.png").stat().st_size > 0
+    assert (tmp_path / "held.png").stat().st_size > 0
 
 
 def test_sim_process_serves_rpgrip_status(tmp_path):
