@@ -558,10 +558,7 @@ def generate_grasps(
     # Seeds (eq. 6 sampling), screened to the n_samples annealed: per grasp a
     # shortlist of twice its share by contact + configuration, then its share of
     # those, the ones meeting the enclosure rule first (the rule costs more than
-    # the screen's contact term, so it sees only the shortlist; a grasp none of
-    # whose shortlisted seeds meets it has its other seeds checked, and those that
-    # do join its shortlist: a deep envelope's best-matching seeds can all sit too
-    # shallow, and annealing from them found no pose deep enough).
+    # the screen's contact term, so it sees only the shortlist).
     ts = time.perf_counter()
     g, h_w, h_c = _draw_seeds(grasps, queries, usable, hand, max(seed_pool, n_samples), rng)
     if g.shape[0] > n_samples:
@@ -569,17 +566,6 @@ def generate_grasps(
         screen = obj.contact(g, links, nearest=SCREEN_NEAREST) + obj.config(g, h_c)
         rows = _best_per_grasp(g, screen, min(g.shape[0], 2 * n_samples))
         meets = encloses(g[rows], h_w[rows], h_c[rows])
-        for gi in np.unique(g[rows]):
-            mine = g[rows] == gi
-            if meets[mine].any() or enclosure is None:
-                continue
-            others = np.setdiff1d(np.flatnonzero(g == gi), rows[mine])
-            found = others[encloses(g[others], h_w[others], h_c[others])]
-            if found.size:
-                own = np.flatnonzero(mine)
-                slots = own[np.argsort(screen[rows[own]], kind="stable")][: found.size]
-                found = found[np.argsort(-screen[found], kind="stable")[: slots.size]]
-                rows[slots[: found.size]], meets[slots[: found.size]] = found, True
         key = np.where(meets, screen[rows], screen[rows] - _UNENCLOSED_PENALTY)
         rows = rows[_best_per_grasp(g[rows], key, n_samples)]
         g, h_w, h_c = g[rows], h_w[rows], h_c[rows]
