@@ -409,11 +409,8 @@ class Simulator:
         takes a tenth of a second or more, which the endpoints must not read as a
         stalled simulation (the arm server's `stall_after`), and the PNG is written
         after the physics steps again."""
-        if self.loop is None:
-            with self.locked() as world:
-                yield world
-            return
-        with self.held(), self.locked() as world:
+        hold = self.held() if self.loop is not None else contextlib.nullcontext()
+        with hold, self.locked() as world:
             yield world
 
     def physics_link(self, name: str) -> int:

@@ -174,10 +174,7 @@ def test_a_benchmark_trial_is_the_sdk_call_plus_ground_truth(taught, monkeypatch
                                                      attempt.grasp)  # fmt: skip
     assert res.rp_target_deg == attempt.rp_target_deg
     assert {k: v for k, v in res.seconds.items() if k in attempt.seconds} == attempt.seconds
-    assert set(res.fingerprints) >= {"object_pose", "cloud"}
-    # The candidates' fingerprint once planning returned some (a "no feasible
-    # grasp" from the planner has none), the chosen one's once one was chosen.
-    assert ("candidates" in res.fingerprints) == (attempt.candidates > 0)
+    assert set(res.fingerprints) >= {"object_pose", "cloud", "candidates"}
     assert ("chosen" in res.fingerprints) == (attempt.rank is not None)
     # Only the judge's verdict is added: held, slipped, dropped, or pushed away.
     if attempt.lifted:
