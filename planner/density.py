@@ -418,9 +418,12 @@ class PoseDensityStack:
         which: ArrayLike,
         *,
         cutoff: float = DEFAULT_CUTOFF,
+        nearest: int | None = None,
     ) -> FloatArray:
         """log pose density of density which[i] at pose (p[i] (3,), q[i] (4,) unit)
-        -> (M,), -inf where no kernel is within `cutoff` (joint metric)."""
+        -> (M,), -inf where no kernel is within `cutoff` (joint metric). With
+        `nearest`, only that many nearest kernels count, in one pass: a lower
+        bound, cheap where kernels crowd (a screen of seeds put on kernels)."""
         if not cutoff > 0:
             raise DensityError(f"cutoff must be positive, got {cutoff}")
         p_ = np.asarray(p, dtype=np.float64).reshape(-1, 3)
@@ -449,13 +452,21 @@ class PoseDensityStack:
             # The fast pass drops log1p(exp(-2 kappa t)), t >= 1 - cutoff^2 / (2 kappa).
             redo = rows
             if 2.0 * self.kappa[i] - cutoff**2 > 40.0:
-                for k in (min(self.nearest, n2), min(_SECOND_PASS * self.nearest, n2)):
+                passes = (
+                    (min(self.nearest, n2), min(_SECOND_PASS * self.nearest, n2))
+                    if nearest is None
+                    else (min(int(nearest), n2),)
+                )
+                for k in passes:
                     d, idx = tree.query(
                         x[redo], k=k, distance_upper_bound=cutoff, workers=worker_threads()
                     )
                     d = np.asarray(d).reshape(redo.size, k)
                     idx = np.minimum(np.asarray(idx).reshape(redo.size, k), n2)
                     out[redo] = _logsumexp_rows(self._peaks[i][idx] - 0.5 * np.square(d))
+                    if nearest is not None:
+                        redo = redo[:0]  # a lower bound: the k nearest only
+                        break
                     redo = redo[np.isfinite(d[:, -1])] if k < n2 else redo[:0]
                     if not redo.size:
                         break

@@ -8,24 +8,33 @@ query densities Q_i (eq. 5) of its links are built; then
 
 1. seeds: a trained grasp g (uniform), one of its links i (uniform), a kernel
    centre of Q_i as the pose s_i of that link (the kernels are i.i.d. draws of
-   Q_i), and h_c ~ C^g; the wrist is h_w = s_i (palm_T_i(h_c))^-1;
-2. the objective (log of the product of eq. 6)
+   Q_i), and h_c ~ C^g; the wrist is h_w = s_i (palm_T_i(h_c))^-1. Many more
+   seeds are drawn than annealed (`seed_pool`); each grasp's best by contact and
+   configuration go on (Golem's 10k-50k seeds, at the cost of a cheap screen);
+2. the objective (log of the product of eq. 6; scored per link, below)
 
        J(h_w, h_c) = sum_i max(log Q_i(h_w o palm_T_i(h_c)), floor_i)
                      + log C^g(h_c) + log W(h_w, h_c)
 
    (floor_i: far below any kernel's peak, so a link off its density costs a
    bounded amount instead of -inf, and annealing moves can still recover).
-   Ranked across grasps, the product favours grasps with more modelled links
-   (each log Q_i of a touching link is positive): an envelope matches the top
-   of almost any object. The enclosure rule below, not a rescaling of J, is
-   what stops an envelope (or a pinch) from being placed over an object;
+   What is annealed and ranked is the score, J with its contact term per
+   modelled link: sum_i(...) * n_mean / n_g (n_g: the grasp's contact models,
+   n_mean: their mean over the grasps), the log of the query densities'
+   geometric mean per link in an average grasp's units. Eq. 6's raw product
+   favours whichever grasp has most links (each log Q_i of a touching link is
+   positive): the five-link cup wall pinch outranked the racquetball envelope
+   and the mug rim pinch on their own training clouds. (Scaling all of J, as
+   this module once did, multiplies the configuration term too, ~20 nats for
+   every grasp, and lets a one-link grasp win.) Candidates carry both. The
+   enclosure rule below is what stops an envelope (or a pinch) from being
+   placed over an object;
 3. staged simulated annealing over all samples at once (numpy batches):
    Metropolis moves of h_w position, h_w orientation (about the palm origin)
    and h_c, with a temperature and step sizes falling geometrically; at the end
    of each stage only the best `keep` fraction (by the best state each sample
    has reached) goes on. The best score over the stages is monotone;
-4. rank, optional arm feasibility filter (h_w) -> bool, the top K, distinct:
+4. rank (by score), optional arm feasibility filter (h_w) -> bool, the top K, distinct:
    a candidate within 1 cm and 20 degrees of a better one of its grasp is left
    out (the arm reaches all copies of a peak or none).
 
@@ -78,7 +87,16 @@ DEFAULT_QUERY_KERNELS = 2000  # per link (FACTS: 5k-15k; fewer keeps a query fas
 # at 4, log Q_i is within 0.07 nats of the position-ball (3 sigma_p) sum for 99 %
 # of poses near the density (measured on the tests' object), 3-5x faster.
 DEFAULT_CUTOFF = 4.0
-DEFAULT_SAMPLES = 1000  # initial samples (Golem: 10k-50k; fewer here, numpy on one core)
+DEFAULT_SAMPLES = 1000  # samples annealed (Golem: 10k-50k; fewer here, numpy on one core)
+# Seeds drawn and screened by their contact and configuration terms (no collision
+# term: a tenth of an annealing step's cost per seed), the enclosure rule checked
+# on a shortlist only; the best DEFAULT_SAMPLES, the same share of every grasp's,
+# are annealed. A seed puts one link on a kernel and lands the others where h_c
+# puts them, so most seeds miss: with 1000 seeds and no screen, the racquetball
+# envelope was not found on its own training cloud (-13 nats against 30 at the
+# demonstrated pose).
+DEFAULT_SEED_POOL = 8000
+SCREEN_NEAREST = 8  # kernels per link term in the screen (a lower bound of log Q_i)
 # Ranked candidates of one grasp closer than this are one option: the top K
 # holds distinct ones (annealing leaves clusters of near-copies of a peak, and
 # when the arm cannot reach one it reaches none of its copies).
@@ -214,6 +232,7 @@ class GraspCandidate:
     enclosure: float = float("nan")  # m, its enclosure depth (nan: not checked)
     intrusion: float = float("nan")  # m, its open hand's sweep cut into the seen surface
     clearance: float = float("nan")  # m, its open hand over the support (inf: none known)
+    score: float = float("nan")  # what ranked it: log_contact per modelled link + the rest
 
 
 @dataclass
@@ -225,7 +244,9 @@ class OptimisationReport:
     best: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     stage_evaluations: list[int] = field(default_factory=list)
+    seeds: int = 0  # seeds drawn and screened (the best `samples[0]` annealed)
     seed_best: float = -np.inf
+    seed_median: float = -np.inf  # of the annealed seeds' objective: how good a start
     query_seconds: float = 0.0
     features_seconds: float = 0.0  # set by `model.plan_grasps`
     enclosing: int = -1  # final samples meeting the enclosure rule (-1: no rule given)
@@ -289,13 +310,19 @@ class _Objective:
         self.q_id = np.zeros(shape, dtype=np.intp)
         self.q_floor = np.full(shape, -np.inf)
         self.q_valid = np.zeros(shape, dtype=bool)
+        links = np.array([max(1, len(tg.contacts.models)) for tg in grasps], dtype=np.float64)
+        self.per_link = links.mean() / links  # the contact term's weight (module docstring)
         for gi, qs in enumerate(queries):
             for c, qu in enumerate(qs):
                 self.q_link[gi, c], self.q_id[gi, c] = qu.link, qu.index
                 self.q_floor[gi, c], self.q_valid[gi, c] = qu.floor, True
 
-    def contact(self, g: NDArray[np.intp], links: FloatArray) -> FloatArray:
-        """sum_i max(log Q_i, floor_i) per sample (M,): links (M, L, 4, 4)."""
+    def contact(
+        self, g: NDArray[np.intp], links: FloatArray, nearest: int | None = None
+    ) -> FloatArray:
+        """sum_i max(log Q_i, floor_i) per sample (M,): links (M, L, 4, 4). With
+        `nearest`, each log Q_i counts only that many nearest kernels (a lower
+        bound; `PoseDensityStack.log_density`)."""
         m = g.shape[0]
         s, c = np.nonzero(self.q_valid[g])
         if self.stack is None or not s.size:
@@ -307,9 +334,18 @@ class _Objective:
             rotation_quaternions(poses[:, :3, :3]),
             self.q_id[gs, c],
             cutoff=self.cutoff,
+            nearest=nearest,
         )
         ll = np.maximum(ll, self.q_floor[gs, c])
         return np.asarray(np.bincount(s, weights=ll, minlength=m))
+
+    def config(self, g: NDArray[np.intp], h_c: FloatArray) -> FloatArray:
+        """log C^g(h_c) per sample (M,)."""
+        out = np.zeros(g.shape[0])
+        for gi in np.unique(g):
+            sel = np.flatnonzero(g == gi)
+            out[sel] = self.grasps[gi].config.log_likelihood(h_c[sel])
+        return out
 
     def terms(
         self,
@@ -319,22 +355,21 @@ class _Objective:
         *,
         reject_below: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(total, contact, config, collision) per sample (M,). With `reject_below`
-        (M,), samples whose contact + config is already below it (the collision
-        term is <= 0) get collision -inf instead of being evaluated: the
+        """(total, contact, config, collision) per sample (M,); total is the score
+        (the contact term per modelled link, module docstring). With `reject_below`
+        (M,), samples whose score without the collision term is already below it
+        (that term is <= 0) get collision -inf instead of being evaluated: the
         optimiser would reject them anyway (half of the objective's time)."""
         m = g.shape[0]
-        config = np.zeros(m)
         links = self.hand.world_link_poses(h_w, h_c)  # (M, L, 4, 4)
-        for gi in np.unique(g):
-            sel = np.flatnonzero(g == gi)
-            config[sel] = self.grasps[gi].config.log_likelihood(h_c[sel])
+        config = self.config(g, h_c)
         contact = self.contact(g, links)
+        scaled = contact * self.per_link[g]
         coll = np.zeros(m)
         if self.collision is not None:
             rows = np.arange(m)
             if reject_below is not None:
-                part = contact + config
+                part = scaled + config
                 # A margin for rounding: skip only clear rejections.
                 skip = part < reject_below - 1e-9 * (1.0 + np.abs(reject_below))
                 coll[skip] = -np.inf
@@ -342,7 +377,7 @@ class _Objective:
             if rows.size:
                 pen = self.collision.link_penalties_fast(self.collision_hand, links[rows])
                 coll[rows] = -self.collision.gamma * pen.sum(axis=-1)
-        return contact + config + coll, contact, config, coll
+        return scaled + config + coll, contact, config, coll
 
     def link_terms(self, gi: int, h_w: FloatArray, h_c: FloatArray) -> dict[str, float]:
         links = self.hand.world_link_poses(h_w[None], h_c[None])[0]
@@ -350,6 +385,47 @@ class _Objective:
             qu.name: float(np.maximum(qu.log_q(links[qu.link][None])[0], qu.floor))
             for qu in self.queries[gi]
         }
+
+
+def _draw_seeds(
+    grasps: Sequence[TrainedGrasp],
+    queries: list[list[_Query]],
+    usable: NDArray[np.bool_],
+    hand: HandModel,
+    n: int,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
+    """n seeds (grasp, h_w, h_c): a usable grasp (uniform), one of its links with a
+    query density (uniform) put on one of that density's kernels, h_c ~ C^g."""
+    g = rng.choice(np.flatnonzero(usable), size=n).astype(np.intp)
+    h_c = np.empty((n, N_JOINTS))
+    h_w = np.empty((n, 4, 4))
+    for gi in np.unique(g):
+        sel = np.flatnonzero(g == gi)
+        h_c[sel] = grasps[gi].config.sample(sel.size, rng)
+        which = rng.integers(len(queries[gi]), size=sel.size)
+        palm_t_link = hand.link_poses(h_c[sel])  # (n, L, 4, 4)
+        for k, qu in enumerate(queries[gi]):
+            sk = np.flatnonzero(which == k)
+            if not sk.size:
+                continue
+            kk = rng.integers(len(qu.density), size=sk.size)
+            s = pq_to_poses(qu.density.density.p[kk], qu.density.density.q[kk])
+            h_w[sel[sk]] = s @ _inverse(palm_t_link[sk, qu.link])
+    return g, h_w, h_c
+
+
+def _best_per_grasp(g: NDArray[np.intp], score: FloatArray, n: int) -> NDArray[np.intp]:
+    """Rows of the n best seeds, each grasp keeping the same share n / len(g) of its
+    own (best first): a grasp whose peaks score low on this object still gets its
+    annealing samples (the cull between stages is what compares grasps)."""
+    rows = []
+    for gi in np.unique(g):
+        sel = np.flatnonzero(g == gi)
+        quota = max(1, round(sel.size * n / g.shape[0]))
+        rows.append(sel[np.argsort(-score[sel], kind="stable")[:quota]])
+    out = np.concatenate(rows)
+    return np.sort(out[np.argsort(-score[out], kind="stable")[:n]])
 
 
 def _small_rotations(n: int, sigma: float, rng: np.random.Generator) -> FloatArray:
@@ -364,6 +440,7 @@ def generate_grasps(
     *,
     collision: SoftCollisionModel | bool | None = True,
     n_samples: int = DEFAULT_SAMPLES,
+    seed_pool: int = DEFAULT_SEED_POOL,
     stages: int = DEFAULT_STAGES,
     steps: int = DEFAULT_STEPS,
     keep: float = DEFAULT_KEEP,
@@ -386,7 +463,10 @@ def generate_grasps(
     collision: True builds the soft collision model (eq. 7) from the features,
     a SoftCollisionModel uses that one, False/None leaves the term out.
     feasible(h_w) -> bool filters the ranked candidates (arm reach, scene);
-    `report` (if given) is filled with per-stage figures. halve_every: in every
+    `report` (if given) is filled with per-stage figures. seed_pool: seeds drawn,
+    of which n_samples are annealed, the same share of each grasp's: the best by
+    contact + configuration, those meeting the enclosure rule first (a pool of at
+    most n_samples: all of them). halve_every: in every
     stage but the last, after each `halve_every` steps only the better half (by
     the best state reached) goes on, never fewer than the stage keeps at its end
     (successive halving: hopeless samples stop costing steps); None: off.
@@ -453,26 +533,6 @@ def generate_grasps(
     col_hand = HandModel.from_spec(hand.spec, point_spacing=collision_spacing)
     obj = _Objective(grasps, queries, hand, col, col_hand)
 
-    # Seeds (eq. 6 sampling).
-    ts = time.perf_counter()
-    g = rng.choice(np.flatnonzero(usable), size=n_samples).astype(np.intp)
-    h_c = np.empty((n_samples, N_JOINTS))
-    h_w = np.empty((n_samples, 4, 4))
-    for gi in np.unique(g):
-        sel = np.flatnonzero(g == gi)
-        h_c[sel] = grasps[gi].config.sample(sel.size, rng)
-        which = rng.integers(len(queries[gi]), size=sel.size)
-        palm_t_link = hand.link_poses(h_c[sel])  # (n, L, 4, 4)
-        for k, qu in enumerate(queries[gi]):
-            sk = np.flatnonzero(which == k)
-            if not sk.size:
-                continue
-            kk = rng.integers(len(qu.density), size=sk.size)
-            s = pq_to_poses(qu.density.density.p[kk], qu.density.density.q[kk])
-            h_w[sel[sk]] = s @ _inverse(palm_t_link[sk, qu.link])
-    score = obj.terms(g, h_w, h_c)[0]
-    rep.seed_best = float(score.max())
-    best_w, best_c, best_s = h_w.copy(), h_c.copy(), score.copy()
     # The enclosure rule: per grasp the least depth (-inf: none), per sample
     # whether its current and its best state meet it.
     need = np.array(
@@ -495,6 +555,25 @@ def generate_grasps(
     def rank_key(s_: FloatArray, ok_: NDArray[np.bool_]) -> FloatArray:
         return np.where(ok_, s_, s_ - _UNENCLOSED_PENALTY)
 
+    # Seeds (eq. 6 sampling), screened to the n_samples annealed: per grasp a
+    # shortlist of twice its share by contact + configuration, then its share of
+    # those, the ones meeting the enclosure rule first (the rule costs more than
+    # the screen's contact term, so it sees only the shortlist).
+    ts = time.perf_counter()
+    g, h_w, h_c = _draw_seeds(grasps, queries, usable, hand, max(seed_pool, n_samples), rng)
+    if g.shape[0] > n_samples:
+        links = hand.world_link_poses(h_w, h_c)
+        screen = obj.contact(g, links, nearest=SCREEN_NEAREST) + obj.config(g, h_c)
+        rows = _best_per_grasp(g, screen, min(g.shape[0], 2 * n_samples))
+        meets = encloses(g[rows], h_w[rows], h_c[rows])
+        key = np.where(meets, screen[rows], screen[rows] - _UNENCLOSED_PENALTY)
+        rows = rows[_best_per_grasp(g[rows], key, n_samples)]
+        g, h_w, h_c = g[rows], h_w[rows], h_c[rows]
+    rep.seeds = int(max(seed_pool, n_samples))
+    score = obj.terms(g, h_w, h_c)[0]
+    rep.seed_best = float(score.max())
+    rep.seed_median = float(np.median(score))
+    best_w, best_c, best_s = h_w.copy(), h_c.copy(), score.copy()
     ok = encloses(g, h_w, h_c)
     best_ok = ok.copy()
     # Samples dropped on the way keep their best states: the ranking at the end
@@ -611,6 +690,7 @@ def generate_grasps(
                 h_w=best_w[i].copy(),
                 h_c=best_c[i].copy(),
                 log_likelihood=float(con[k] + cfg[k] + coll[k]),
+                score=float(con[k] * obj.per_link[gi] + cfg[k] + coll[k]),
                 log_contact=float(con[k]),
                 log_config=float(cfg[k]),
                 log_collision=float(coll[k]),

@@ -478,6 +478,7 @@ def candidates_to_json(candidates: Sequence[GraspCandidate]) -> list[dict[str, A
             "h_w": [[float(v) for v in row] for row in np.asarray(c.h_w)],
             "h_c": [float(v) for v in c.h_c],
             "log_likelihood": _finite(c.log_likelihood),
+            "score": _finite(c.score),
             "log_contact": _finite(c.log_contact),
             "log_config": _finite(c.log_config),
             "log_collision": _finite(c.log_collision),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -185,6 +186,56 @@ def test_ranked_candidates_are_distinct_options(
         for b in out[:i]:
             dp, ang = pose_error(a.h_w, b.h_w)
             assert dp >= 0.01 or ang >= 20.0, (dp, ang)
+
+
+def test_seeds_are_screened_to_the_best_of_a_larger_pool(
+    features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
+) -> None:
+    """With no annealing steps the result is the seeds themselves: 100 screened
+    from 4000 by contact and configuration start far better than 100 drawn (their
+    median), and the best of them is no worse."""
+    few, screened = OptimisationReport(), OptimisationReport()
+    kw = dict(n_samples=100, stages=1, steps=0, query_kernels=1500, top_k=3)
+    a = generate_grasps([grasp], features, hand, np.random.default_rng(8), seed_pool=100,
+                        report=few, **kw)  # fmt: skip
+    b = generate_grasps([grasp], features, hand, np.random.default_rng(8), seed_pool=4000,
+                        report=screened, **kw)  # fmt: skip
+    assert few.seeds == 100 and screened.seeds == 4000 and screened.samples == [100]
+    assert screened.seed_median > few.seed_median + 10.0, (few.seed_median, screened.seed_median)
+    assert b[0].score >= a[0].score
+
+
+def test_each_grasp_keeps_its_share_of_the_screened_seeds() -> None:
+    from rpgrip.planner.grasp_optimisation import _best_per_grasp
+
+    g = np.array([0] * 60 + [1] * 40)
+    score = np.concatenate([np.arange(60.0) + 100.0, np.arange(40.0)])  # grasp 0 scores higher
+    rows = _best_per_grasp(g, score, 10)
+    assert sorted(g[rows].tolist()) == [0] * 6 + [1] * 4  # 60 % and 40 %, not the top 10
+    assert set(score[rows[g[rows] == 1]]) == {36.0, 37.0, 38.0, 39.0}  # grasp 1's best
+
+
+def test_grasps_are_ranked_per_modelled_link(
+    features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
+) -> None:
+    """A grasp with twice the links (each model twice: twice the contact term)
+    does not win for that alone, as it would on eq. 6's raw product: the score
+    counts the contact term per modelled link (the same fit per link: the same
+    score), and the candidates come in its order."""
+    twice = TrainedGrasp(
+        replace(grasp.contacts, models=tuple(grasp.contacts.models) * 2),
+        grasp.config, MOTOR, "twice",
+    )  # fmt: skip
+    out = generate_grasps([grasp, twice], features, hand, np.random.default_rng(9), **FAST)
+    n = np.array([len(grasp.contacts.models), 2 * len(grasp.contacts.models)], dtype=float)
+    for c in out:
+        rest = c.log_config + c.log_collision
+        assert c.score == pytest.approx(c.log_contact * n.mean() / n[c.grasp] + rest)
+    assert [c.score for c in out] == sorted((c.score for c in out), reverse=True)
+    best = {gi: max(c.score for c in out if c.grasp == gi) for gi in (0, 1)}
+    assert abs(best[0] - best[1]) < 3.0, best  # the same fit per link
+    raw = {gi: max(c.log_likelihood for c in out if c.grasp == gi) for gi in (0, 1)}
+    assert raw[1] > raw[0] + 20.0, raw  # the raw product would always rank "twice" first
 
 
 def test_infeasible_everywhere_raises(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from planner_objects import CAMERA, ellipsoid_cloud, pose_error
+from planner_objects import CAMERA, CENTRE, ellipsoid_cloud, pose_error
 from scipy.spatial.transform import Rotation
 
 from rpgrip.host.motor_command import MotorCommand
@@ -136,12 +136,22 @@ def test_optimised_learning_writes_the_report(tmp_path: Path) -> None:
     assert (tmp_path / "rep" / "kinaesthetic.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def _ellipsoid_twins() -> list[np.ndarray]:
+    """The identity wrist pose and its images under the ellipsoid's half turns."""
+    twins = [np.eye(4)]
+    for axis in "xyz":
+        turn = np.eye(4)
+        turn[:3, :3] = Rotation.from_euler(axis, 180, degrees=True).as_matrix()
+        turn[:3, 3] = CENTRE - turn[:3, :3] @ CENTRE
+        twins.append(turn)
+    return twins
+
+
 def test_plan_on_the_moved_object_returns_the_demonstrated_grasp(model: GraspModel) -> None:
     """Same object in a new pose, from its own cloud (features recomputed): the top
-    grasp relative to the object is the demonstrated one (h_w = I relative). The
-    ellipsoid is symmetric: for about half of the seeds the top grasp is the
-    demonstrated one turned by 180 degrees (~0.11 m, ~180 deg off), equally good;
-    the seed picks a plan that is the demonstrated one."""
+    grasp relative to the object is the demonstrated one (h_w = I relative), or
+    its twin under the ellipsoid's symmetry (a half turn about one of its axes
+    through its centre: the same grasp of the same surface, equally good)."""
     t = np.eye(4)
     t[:3, :3] = Rotation.from_euler("zyx", [50, 0, 0], degrees=True).as_matrix()
     t[:3, 3] = [0.05, -0.03, 0.0]
@@ -151,7 +161,8 @@ def test_plan_on_the_moved_object_returns_the_demonstrated_grasp(model: GraspMod
         model, rot.apply(cloud) + t[:3, 3], camera=rot.apply(CAMERA) + t[:3, 3],
         rng=np.random.default_rng(1), top_k=5, **FAST,
     )  # fmt: skip
-    dp, ang = pose_error(np.linalg.inv(t) @ out[0].h_w, np.eye(4))
+    relative = np.linalg.inv(t) @ out[0].h_w
+    dp, ang = min(pose_error(relative, twin) for twin in _ellipsoid_twins())
     assert dp < 0.010 and ang < 20.0, (dp, ang)
     js = candidates_to_json(out)
     json.dumps(js, allow_nan=False)
