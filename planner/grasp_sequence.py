@@ -11,6 +11,8 @@ It talks only to the SDK's seams (an `Arm`, a `Gripper`, a `DepthCamera`, the
 an outcome, not an exception: `attempt.reason` names the stage ("no feasible
 grasp", "approach failed", "grip not settled", "RP not locked", ...), and
 `attempt.message` says why. Device faults (a port gone, a servo error) raise.
+Planning runs a second, broader search (`SEARCHES`) when the first gives no
+grasp the arm can take; `attempt.searches` says how many ran.
 
 `observer` (a `GraspObserver`) is told at each step; the benchmark uses it to
 judge by the simulator's ground truth (where the object was pushed, whether it
@@ -61,6 +63,13 @@ RP_TOLERANCE_DEG = 4.0  # RP angles this close to the grasp's need no reconfigur
 MIN_HOLDING_FINGERS = 2
 SLIP_RAD = 0.25
 STAGES = ("capture", "plan", "choose", "reconfigure", "approach_grip", "lift_hold")
+# The searches tried in turn until one gives a grasp the arm can take. The first
+# screens its seeds (`generate_grasps`' seed_pool): the annealing goes to the
+# best-matching starts, which is what finds the grasps' peaks on a novel object.
+# When a grasp's best-matching starts all sit too shallow for its enclosure rule,
+# or the arm reaches none of the peaks found, the second search draws its seeds
+# unscreened, spread over every kernel of the query densities (seed_pool 0).
+SEARCHES: tuple[dict[str, Any], ...] = ({}, {"seed_pool": 0})
 
 
 class GraspObserver:
@@ -106,6 +115,7 @@ class GraspAttempt:
     message: str = ""
     seconds: dict[str, float] = field(default_factory=dict)
     candidates: int = 0
+    searches: int = 0  # the SEARCHES run (a second when the first gave no feasible grasp)
     rank: int | None = None  # the chosen candidate's rank
     grasp: int | None = None  # the trained grasp it came from
     grasp_name: str = ""
@@ -188,13 +198,26 @@ def grasp_object(
             arm.set_target(object_obstacle(cloud, table_top_z=cell.table_top_z))
         att.cloud, att.capture_stamp = cloud, shot.stamp
         obs.captured(shot, cloud)
-        with timed(att.seconds, "plan"):
-            att.ranked = plan_grasps(model, cloud, camera=shot.camera_position, support=table,
-                                     rng=rng, top_k=top_k)  # fmt: skip
-        att.candidates = len(att.ranked)
-        obs.planned(att)
-        with timed(att.seconds, "choose"):
-            att.rank, att.reach = choose_grasp(arm, att.ranked)
+        for n, search in enumerate(SEARCHES, start=1):
+            att.searches, last = n, n == len(SEARCHES)
+            try:
+                with timed(att.seconds, "plan"):
+                    att.ranked = plan_grasps(model, cloud, camera=shot.camera_position,
+                                             support=table, rng=rng, top_k=top_k,
+                                             **search)  # fmt: skip
+                att.candidates = len(att.ranked)
+                obs.planned(att)
+                with timed(att.seconds, "choose"):
+                    att.rank, att.reach = choose_grasp(arm, att.ranked)
+                break
+            except NoFeasibleGraspError:
+                if last:
+                    raise
+            except GraspExecutionError as exc:
+                if last or exc.stage != "no feasible grasp":
+                    raise
+            att.ranked, att.candidates = [], 0
+        assert att.rank is not None and att.reach is not None
         chosen = att.ranked[att.rank]
         att.grasp, att.grasp_name = int(chosen.grasp), chosen.name
         att.enclosure_mm = _mm(chosen.enclosure)
@@ -253,4 +276,4 @@ def grasp_object(
     return att
 
 
-__all__ = ["STAGES", "GraspAttempt", "GraspObserver", "grasp_object", "timed"]
+__all__ = ["SEARCHES", "STAGES", "GraspAttempt", "GraspObserver", "grasp_object", "timed"]

@@ -135,6 +135,7 @@ class TrialResult:
     grasp_name: str = ""
     rank: int | None = None  # its rank among the planner's candidates
     candidates: int = 0
+    searches: int = 0  # the planner's searches run (`grasp_sequence.SEARCHES`)
     enclosure_mm: float | None = None  # its open fingertips past the object's middle
     intrusion_mm: float | None = None  # its open fingers' sweep into the seen surface
     clearance_mm: float | None = None  # its open hand over the table, as planned
@@ -290,6 +291,7 @@ def _copy_attempt(attempt: GraspAttempt, res: TrialResult) -> None:
     res.reason, res.message = attempt.reason, attempt.message
     res.seconds.update(attempt.seconds)
     res.candidates, res.rank, res.grasp = attempt.candidates, attempt.rank, attempt.grasp
+    res.searches = attempt.searches
     res.grasp_name = attempt.grasp_name
     res.enclosure_mm, res.intrusion_mm = attempt.enclosure_mm, attempt.intrusion_mm
     res.clearance_mm, res.raised_mm = attempt.clearance_mm, attempt.raised_mm
@@ -786,6 +788,8 @@ def summarise(
         # cell) against the truth, over the trials that lifted.
         judged = [r for r in rs if r.get("sdk_holding") is not None]
         agree = sum(bool(r["sdk_holding"]) == bool(r["success"]) for r in judged)
+        # Trials whose first search gave no feasible grasp (`grasp_sequence.SEARCHES`).
+        again = [r for r in rs if r.get("searches", 0) > 1]
         out[m] = {
             "trials": len(rs),
             "successes": ok,
@@ -795,6 +799,11 @@ def summarise(
             "failures": dict(Counter(r["reason"] for r in rs if not r["success"])),
             "reconfigured": sum(bool(r.get("reconfigured")) for r in rs),
             "sdk_holding_agrees": f"{agree}/{len(judged)}",
+            "searched_again": {
+                "trials": len(again),
+                "successes": sum(bool(r["success"]) for r in again),
+                "no_feasible_grasp": sum(r["reason"] == "no feasible grasp" for r in again),
+            },
             "median_seconds": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
             "total_seconds": {k: round(float(np.sum(v)), 1) for k, v in stages.items()},
             "median_achieved_rtf": round(float(np.median(rtfs)), 2) if rtfs else None,
@@ -920,6 +929,12 @@ def format_table(summary: dict[str, Any], grasp_names: Sequence[str]) -> str:
         if summary[m].get("sdk_holding_agrees"):
             lines.append(f"{m}: the hand's own holding verdict agrees with the truth in "
                          f"{summary[m]['sdk_holding_agrees']} lifted trials")  # fmt: skip
+    for m in models:
+        again = summary[m].get("searched_again")
+        if again and again["trials"]:
+            lines.append(f"{m}: a second search after none feasible in {again['trials']} "
+                         f"trials: {again['successes']} held, "
+                         f"{again['no_feasible_grasp']} still none feasible")  # fmt: skip
     for m in models:
         fails = summary[m]["failures"]
         if fails:

@@ -147,7 +147,13 @@ def test_summary_counts_per_training_grasp_and_reasons():
         _result("optimised", 0, True, "held"),
         _result("optimised", 1, False, "dropped"),
     ]
+    results[2]["searches"] = 2  # a second search that found none feasible either
+    results[4]["searches"] = 2  # one that found the grasp that held
     s = summarise(results, ["estimated", "optimised"], ["g1", "g2"])
+    assert s["estimated"]["searched_again"] == {"trials": 1, "successes": 0,
+                                                "no_feasible_grasp": 1}  # fmt: skip
+    assert s["optimised"]["searched_again"] == {"trials": 1, "successes": 1,
+                                                "no_feasible_grasp": 0}  # fmt: skip
     assert s["estimated"]["successes"] == 1 and s["estimated"]["trials"] == 3
     assert s["estimated"]["per_grasp"]["g1"] == {"trials": 2, "successes": 1, "rate": 0.5}
     assert s["estimated"]["per_grasp"]["g2"]["rate"] is None
@@ -155,6 +161,7 @@ def test_summary_counts_per_training_grasp_and_reasons():
     assert s["optimised"]["rate"] == pytest.approx(2 / 3)
     table = format_table(s, ["g1", "g2"])
     assert "estimated" in table and "2/3" in table and "no feasible grasp 1" in table
+    assert "optimised: a second search after none feasible in 1 trials: 1 held" in table
     head, *rows = table.splitlines()[:3]
     for row in rows:  # the overall rate sits under its heading, however wide it is
         assert row[head.index("all") :].startswith(f"{s[row.split()[0]]['successes']}/")

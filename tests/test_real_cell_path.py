@@ -181,3 +181,25 @@ def test_a_benchmark_trial_is_the_sdk_call_plus_ground_truth(taught, monkeypatch
         assert res.reason in ("held", "slipped", "dropped", "collision"), res
     else:
         assert res.reason == attempt.reason and not res.success
+
+
+def test_a_second_search_follows_a_first_that_finds_no_feasible_grasp(taught, monkeypatch) -> None:
+    """The sequence tries `SEARCHES` in turn: after a search that gives no grasp
+    the arm can take (here one whose feasibility filter refuses every pose), the
+    next one plans again, and the attempt says how many ran. With that search
+    alone, the attempt is a 'no feasible grasp' after one search."""
+    from rpgrip.planner import grasp_sequence
+    from rpgrip.sim.grasp_experiment import TrialSpec, run_trial
+
+    _, model, _ = taught
+    refuses_all = {"feasible": lambda h_w: False}
+    spec = TrialSpec(OBJECT, "018_plum", pose=0, seed=3, model_set="estimated",
+                     model_path=str(model), real_time_factor=2.0)  # fmt: skip
+    monkeypatch.setattr(grasp_sequence, "SEARCHES", (refuses_all,))
+    alone = run_trial(spec)
+    assert (alone.reason, alone.searches, alone.candidates) == ("no feasible grasp", 1, 0), alone
+    monkeypatch.setattr(grasp_sequence, "SEARCHES", (refuses_all, {}))
+    res = run_trial(spec)
+    assert res.searches == 2, res
+    if res.reason != "no feasible grasp":  # the second search's own verdict may be that
+        assert res.candidates > 0 and res.rank is not None and res.grasp == 0, res
