@@ -16,6 +16,7 @@ other-gripper file raises `ModelFileError` (`ModelGripperMismatchError`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
@@ -37,6 +38,7 @@ from rpgrip.planner.contact_model import (
     ContactModel,
     GraspContactModels,
     NoContactError,
+    learn_contact_models,
 )
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.density import ObjectDensity
@@ -282,6 +284,11 @@ def default_config_sigma() -> FloatArray:
     return sigma
 
 
+def _contact_fingers(contacts: GraspContactModels) -> set[int]:
+    """Finger numbers of the links with contact models ("f1_l4" -> 1; not the palm)."""
+    return {int(m.name[1]) for m in contacts.models if m.name != "palm"}
+
+
 def learn_model(
     demos: Sequence[Demonstration],
     *,
@@ -321,7 +328,8 @@ def learn_model(
     None: no depth rule.
     views: learn from each demonstration's first `views` views only
     (`Demonstration.first_views`; 1: the single view a test object is seen
-    from); None: all of them.
+    from); None: all of them. Which fingers touch (min_fingers, opposition) is
+    still judged on the whole scan: one view hides an envelope's far fingers.
     Returns the model and the optimisation results ([] without `optimise`)."""
     if not demos:
         raise ModelError("no demonstrations given: learning needs at least one")
@@ -337,6 +345,7 @@ def learn_model(
             )
     if config_sigma is None:
         config_sigma = default_config_sigma()
+    scans = list(demos)  # whole, for which fingers touch (below)
     if views is not None:
         demos = [d.first_views(views) for d in demos]
     hand = HandModel.from_spec(spec)
@@ -362,9 +371,18 @@ def learn_model(
             plane = ((0.0, 0.0, float(support_height)), (0.0, 0.0, 1.0))
             depth = demonstration_enclosure(d.cloud, h_w, plane=plane, spec=spec)
             grasp = dataclasses.replace(grasp, enclosure=depth)
-        # Finger numbers of the links with contact models ("f1_l4" -> 1; not the palm).
-        fingers = {int(m.name[1]) for m in grasp.contacts.models if m.name != "palm"}
-        links = ", ".join(m.name for m in grasp.contacts.models)
+        # Which fingers touch the object is a fact of the demonstration, not of
+        # what one view saw: a single view hides the fingers on the far side of
+        # an envelope (the plum, cup and ball envelopes kept contact models on one
+        # finger only, and opposition refused them), so it is judged on the whole
+        # scan; the contact models stay those of the views learned from.
+        touching = grasp.contacts
+        if demos[i] is not scans[i]:  # learned from some of its views
+            whole = demonstration_features(scans[i], voxel_size=voxel_size, radius=radius)
+            with contextlib.suppress(NoContactError):  # else the view's contacts stand
+                touching = learn_contact_models(whole, hand.world_link_poses(h_w, h_c), hand)
+        fingers = _contact_fingers(touching)
+        links = ", ".join(m.name for m in touching.models)
         reason = ""
         if len(fingers) < min_fingers:
             reason = f"contact models on {len(fingers)} finger(s) only ({links}): no opposition"

@@ -196,3 +196,25 @@ def test_enclosure_depth_is_learned_saved_and_checked(tmp_path: Path) -> None:
     np.savez(bad, meta=np.array(json.dumps(meta)), **ruled.arrays())
     with pytest.raises(ModelFileError, match="enclosure"):
         GraspModel.load(bad)
+
+
+def test_opposition_is_judged_on_the_whole_scan_when_learning_from_one_view() -> None:
+    """A single view hides the fingers on the far side of an envelope. Here view
+    0 sees only the ball on finger 1's pad, view 1 the ball on finger 2's (they
+    close against each other at RP 0/0). Learned from the first view, the grasp
+    keeps the contact models of what that view saw (finger 1), and opposition,
+    a fact of the demonstration, is judged on the whole scan: it is kept. A scan
+    that never saw finger 2's ball is refused."""
+    two = _fingertips_demo(0.0)
+    n = two.cloud.shape[0] // 2  # f1's ball first, then f2's
+    views = np.repeat([0, 1], [n, two.cloud.shape[0] - n])
+    cameras = np.array([CAMERA, CAMERA])
+    scan = Demonstration(two.cloud, CAMERA, two.h_w, two.h_c, MOTOR, "two balls",
+                         views=views, cameras=cameras)  # fmt: skip
+    kw = dict(optimise=False, skip_no_contact=True, min_fingers=2, opposition=True, views=1)
+    model, _ = learn_model([scan], **kw)
+    assert not model.learner["skipped"]
+    assert {m.name[:2] for m in model.grasps[0].contacts.models} == {"f1"}
+    seen_once = Demonstration(two.cloud[:n], CAMERA, two.h_w, two.h_c, MOTOR, "one ball")
+    with pytest.raises(ModelError, match="1 finger"):
+        learn_model([seen_once], **kw)
