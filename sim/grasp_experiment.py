@@ -385,7 +385,10 @@ class ExperimentConfig:
     # Learn from each demonstration's first N turntable views (None: all). 1, the
     # one view the cell's camera takes, is how test objects are seen (and how the
     # paper and `rpgrip teach` see training objects): on test, seed 0 it held
-    # 22/60 and 13/60 against 20/60 and 11/60 from all 4 views (within noise).
+    # 22/60 and 13/60 against 20/60 and 11/60 from all 4 views (within noise);
+    # with the screened planner, all 4 views held 14 and 4 of the first 36 and 35
+    # trials against 16 and 11 (the far fingers' models match no single view).
+    # Which fingers touch is judged on the whole scan all the same (`learn_model`).
     training_views: int | None = 1
 
     @property
