@@ -16,7 +16,6 @@ other-gripper file raises `ModelFileError` (`ModelGripperMismatchError`).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
@@ -284,11 +283,6 @@ def default_config_sigma() -> FloatArray:
     return sigma
 
 
-def _contact_fingers(contacts: GraspContactModels) -> set[int]:
-    """Finger numbers of the links with contact models ("f1_l4" -> 1; not the palm)."""
-    return {int(m.name[1]) for m in contacts.models if m.name != "palm"}
-
-
 def learn_model(
     demos: Sequence[Demonstration],
     *,
@@ -376,13 +370,16 @@ def learn_model(
         # an envelope (the plum, cup and ball envelopes kept contact models on one
         # finger only, and opposition refused them), so it is judged on the whole
         # scan; the contact models stay those of the views learned from.
-        touching = grasp.contacts
+        touching: tuple[ContactModel, ...] = grasp.contacts.models
         if demos[i] is not scans[i]:  # learned from some of its views
             whole = demonstration_features(scans[i], voxel_size=voxel_size, radius=radius)
-            with contextlib.suppress(NoContactError):  # else the view's contacts stand
-                touching = learn_contact_models(whole, hand.world_link_poses(h_w, h_c), hand)
-        fingers = _contact_fingers(touching)
-        links = ", ".join(m.name for m in touching.models)
+            try:
+                poses = hand.world_link_poses(h_w, h_c)
+                touching = learn_contact_models(whole, poses, hand).models
+            except NoContactError:
+                touching = ()  # no finger touches the whole scan: refused below
+        fingers = {int(m.name[1]) for m in touching if m.name != "palm"}  # "f1_l4" -> 1
+        links = ", ".join(m.name for m in touching) or "none"
         reason = ""
         if len(fingers) < min_fingers:
             reason = f"contact models on {len(fingers)} finger(s) only ({links}): no opposition"
