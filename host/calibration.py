@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from rpgrip.host.files import FileFormatError
 from rpgrip.host.finger_kinematics import finger_link_poses
-from rpgrip.host.sensor_model import UNSENSED, SensorModel
+from rpgrip.host.sensor_model import COUPLING_TERMS, UNSENSED, SensorModel, coupling_terms
 from rpgrip.host.spec import N_JOINTS, N_SENSORS, SENSOR_JOINTS
 
 
@@ -34,17 +34,20 @@ class CalibrationError(ValueError):
     """The data cannot determine the model (too few, degenerate or non-finite samples)."""
 
 
-def _check_readings(counts: np.ndarray, motor: np.ndarray, min_samples: int = 8) -> int:
+def _check_readings(
+    counts: np.ndarray, motor: np.ndarray, current: np.ndarray, min_samples: int = 8
+) -> int:
     n = int(counts.shape[0])
-    if counts.shape != (n, N_SENSORS) or motor.shape != (n, 3):
+    if counts.shape != (n, N_SENSORS) or motor.shape != (n, 3) or current.shape != (n, 3):
         raise CalibrationError(
-            f"need counts (N, 8) and motor (N, 3); got {counts.shape}, {motor.shape}"
+            f"need counts (N, 8), motor (N, 3) and current (N, 3); got {counts.shape}, "
+            f"{motor.shape}, {current.shape}"
         )
     if n < min_samples:
         raise CalibrationError(
             f"{n} samples are too few; record at least {min_samples} (50+ is better)"
         )
-    for name, arr in (("counts", counts), ("motor", motor)):
+    for name, arr in (("counts", counts), ("motor", motor), ("current", current)):
         if not np.all(np.isfinite(arr)):
             raise CalibrationError(f"{name} contains NaN or inf")
     return n
@@ -61,17 +64,18 @@ def _lstsq(a: np.ndarray, b: np.ndarray, what: str) -> np.ndarray:
 
 
 def fit_from_joint_angles(
-    counts: np.ndarray, motor: np.ndarray, reference: np.ndarray
+    counts: np.ndarray, motor: np.ndarray, current: np.ndarray, reference: np.ndarray
 ) -> SensorModel:
     """Eq. 1 from readings and reference joint angles.
 
     counts (N, 8) filtered sensor readings, motor (N, 3) filtered motor positions
-    in rad, reference (N, 14) joint angles in rad.
+    in rad, current (N, 3) motor currents in A, reference (N, 14) joint angles in rad.
     """
     counts = np.asarray(counts, dtype=float)
     motor = np.asarray(motor, dtype=float)
+    current = np.asarray(current, dtype=float)
     reference = np.asarray(reference, dtype=float)
-    n = _check_readings(counts, motor)
+    n = _check_readings(counts, motor, current)
     if reference.shape != (n, N_JOINTS):
         raise CalibrationError(f"need reference (N, 14), got {reference.shape}")
     if not np.all(np.isfinite(reference)):
@@ -83,9 +87,9 @@ def fit_from_joint_angles(
         gain[ch], offset[ch] = _lstsq(a, reference[:, joint], f"sensor A{ch}")
     sensed = np.zeros((n, N_JOINTS))
     sensed[:, list(SENSOR_JOINTS)] = counts * gain + offset
-    coupling = np.empty((len(UNSENSED), 4))
+    coupling = np.empty((len(UNSENSED), len(COUPLING_TERMS)))
     for k, (idx, finger, j1, j2) in enumerate(UNSENSED):
-        a = np.column_stack([motor[:, finger], sensed[:, j1], sensed[:, j2], np.ones(n)])
+        a = coupling_terms(motor[:, finger], sensed[:, j1], sensed[:, j2], current[:, finger])
         coupling[k] = _lstsq(a, reference[:, idx], f"joint {idx} (finger {finger})")
     return SensorModel(gain=gain, offset=offset, coupling=coupling)
 
@@ -121,6 +125,7 @@ def _inverse(t: np.ndarray) -> np.ndarray:
 def fit_from_tracker_poses(
     counts: np.ndarray,
     motor: np.ndarray,
+    current: np.ndarray,
     camera_M_palm_tracker: np.ndarray,
     camera_M_link_tracker: Mapping[tuple[int, int], np.ndarray],
     initial: SensorModel | None = None,
@@ -131,13 +136,15 @@ def fit_from_tracker_poses(
 ) -> TrackerFit:
     """Eq. 2: fit the model and tracker transforms to tracked poses.
 
-    counts (N, 8), motor (N, 3) rad; camera_M_palm_tracker (N, 4, 4); for each
-    tracked (finger, link) with link in 0..4, camera_M_link_tracker (N, 4, 4).
+    counts (N, 8), motor (N, 3) rad, current (N, 3) A; camera_M_palm_tracker
+    (N, 4, 4); for each tracked (finger, link) with link in 0..4,
+    camera_M_link_tracker (N, 4, 4).
     Rotation residuals are scaled by `rotation_scale` metres per radian.
     """
     counts = np.asarray(counts, dtype=float)
     motor = np.asarray(motor, dtype=float)
-    n = _check_readings(counts, motor)
+    current = np.asarray(current, dtype=float)
+    n = _check_readings(counts, motor, current)
     palm_obs = np.asarray(camera_M_palm_tracker, dtype=float)
     keys = sorted(camera_M_link_tracker)
     if not keys:
@@ -162,10 +169,11 @@ def fit_from_tracker_poses(
     nom_links = {k: np.eye(4) for k in keys}
     if nominal_link_M_tracker:
         nom_links.update({k: np.asarray(v) for k, v in nominal_link_M_tracker.items()})
-    n_model = 2 * N_SENSORS + 4 * len(UNSENSED)
+    n_coupling = len(COUPLING_TERMS) * len(UNSENSED)
+    n_model = 2 * N_SENSORS + n_coupling
     x0_model = np.concatenate([start.gain, start.offset, start.coupling.ravel()])
     scale = np.concatenate([np.abs(start.gain) + 1e-6, np.full(N_SENSORS, 0.1),
-                            np.full(4 * len(UNSENSED), 0.1)])  # fmt: skip
+                            np.full(n_coupling, 0.1)])  # fmt: skip
     x0 = np.concatenate([np.zeros(n_model), np.zeros(6 * (1 + len(keys)))])
 
     def unpack(x: np.ndarray) -> tuple[SensorModel, np.ndarray, list[np.ndarray]]:
@@ -173,7 +181,7 @@ def fit_from_tracker_poses(
         model = SensorModel(
             gain=m[:N_SENSORS],
             offset=m[N_SENSORS : 2 * N_SENSORS],
-            coupling=m[2 * N_SENSORS :].reshape(len(UNSENSED), 4),
+            coupling=m[2 * N_SENSORS :].reshape(len(UNSENSED), len(COUPLING_TERMS)),
             gripper=start.gripper,
         )
         t = x[n_model:].reshape(-1, 6)
@@ -183,7 +191,7 @@ def fit_from_tracker_poses(
 
     def residuals(x: np.ndarray) -> np.ndarray:
         model, palm, links = unpack(x)
-        h = model.estimate(counts, motor)
+        h = model.estimate(counts, motor, current)
         fk = {f: finger_link_poses(f, h) for f in {k[0] for k in keys}}
         pred = np.stack(
             [_inverse(palm) @ fk[f][:, link] @ t for (f, link), t in zip(keys, links, strict=True)]
@@ -221,7 +229,10 @@ def tracker_arrays(
 
 
 def fit_recording(
-    data: dict[str, np.ndarray], rows: np.ndarray | None = None, method: str = "chain"
+    data: dict[str, np.ndarray],
+    rows: np.ndarray | None = None,
+    method: str = "chain",
+    terms: tuple[str, ...] = COUPLING_TERMS,
 ) -> TrackerFit:
     """Eq. 2 on a tracker recording (optionally only `rows`), from the nominal model
     and the trackers' nominal mounts (`mount_f<m>_l<k>`, `palm_tracker_mount`;
@@ -236,25 +247,30 @@ def fit_recording(
     t against tracker t + 1: first the sensed channels from the palm and the
     trackers on links 0-2 (which joints 3, 4 do not move), then joints 3 and 4
     of every sample from the relative pose of the trackers on links 2-3 and 3-4,
-    and eq. 1's couplings by linear least squares on those."""
+    and eq. 1's couplings by linear least squares on those, on the coupling
+    `terms` (the others 0; ("motor_rad", "h1", "h2", "one") is the paper's form)."""
     try:
         counts, motor, palm = data["counts"], data["motor"], data["palm_tracker"]
+        current = data["current"]
     except KeyError as exc:
         raise FileFormatError(f"recording is missing {exc}") from None
     poses, mounts = tracker_arrays(data)
     sel = slice(None) if rows is None else rows
     if method not in ("chain", "joint"):
         raise CalibrationError(f"fit method {method!r}: use 'chain' or 'joint'")
+    if not set(terms) <= set(COUPLING_TERMS):
+        raise CalibrationError(f"coupling terms {terms}: choose from {COUPLING_TERMS}")
+    cols = [k for k, name in enumerate(COUPLING_TERMS) if name in terms]
     use = poses if method == "joint" else {k: v for k, v in poses.items() if k[1] <= 2}
     fit = fit_from_tracker_poses(
-        counts[sel], motor[sel], palm[sel], {k: v[sel] for k, v in use.items()},
+        counts[sel], motor[sel], current[sel], palm[sel], {k: v[sel] for k, v in use.items()},
         nominal_palm_M_tracker=data.get("palm_tracker_mount"),
         nominal_link_M_tracker={k: mounts[k] for k in use},
     )  # fmt: skip
     if method == "joint":
         return fit
-    c, m = counts[sel], motor[sel]
-    h = fit.model.estimate(c, m)
+    c, m, i = counts[sel], motor[sel], current[sel]
+    h = fit.model.estimate(c, m, i)
     coupling = fit.model.coupling.copy()
     for n, (idx, finger, j1, j2) in enumerate(UNSENSED):
         joint = (idx - 2) % 4 + 1  # 3 or 4
@@ -266,10 +282,11 @@ def fit_recording(
         b = poses[k1][sel] @ np.linalg.inv(mounts[k1])
         rel = np.linalg.inv(a) @ b  # link joint-1 -> link joint: rot_y(theta)
         angle = np.arctan2(rel[:, 0, 2], rel[:, 0, 0])
-        a_mat = np.column_stack([m[:, finger], h[:, j1], h[:, j2], np.ones(len(m))])
-        if np.linalg.matrix_rank(a_mat) < 4:
+        a_mat = coupling_terms(m[:, finger], h[:, j1], h[:, j2], i[:, finger])[:, cols]
+        if np.linalg.matrix_rank(a_mat) < len(cols):
             raise CalibrationError(f"joint {idx}: readings do not vary enough to fit eq. 1")
-        coupling[n] = np.linalg.lstsq(a_mat, angle, rcond=None)[0]
+        coupling[n] = 0.0
+        coupling[n, cols] = np.linalg.lstsq(a_mat, angle, rcond=None)[0]
     model = SensorModel(gain=fit.model.gain, offset=fit.model.offset, coupling=coupling,
                         gripper=fit.model.gripper)  # fmt: skip
     return TrackerFit(model, fit.palm_M_palm_tracker, fit.link_M_tracker, fit.rms_position,
@@ -289,12 +306,12 @@ def calibrate_file(data_path: str, out_path: str) -> list[str]:
     except (OSError, ValueError) as exc:
         raise FileFormatError(f"{data_path}: not a readable .npz recording ({exc})") from exc
     try:
-        counts, motor = arrays["counts"], arrays["motor"]
+        counts, motor, current = arrays["counts"], arrays["motor"], arrays["current"]
     except KeyError as exc:
         raise FileFormatError(f"{data_path}: missing array {exc}") from None
     if "reference" in arrays:
-        model = fit_from_joint_angles(counts, motor, arrays["reference"])
-        err = np.abs(model.estimate(counts, motor) - arrays["reference"])
+        model = fit_from_joint_angles(counts, motor, current, arrays["reference"])
+        err = np.abs(model.estimate(counts, motor, current) - arrays["reference"])
         lines = [
             f"joint-angle fit: residual median {np.degrees(np.median(err)):.2f} deg, "
             f"max {np.degrees(err.max()):.2f} deg over {len(counts)} samples"

@@ -169,7 +169,8 @@ class Gripper:
         tendons = self.tendons()
         sample = self.sensors.latest(self.max_sample_age)
         motor = np.array([tendons[f].motor_rad for f in range(3)])
-        h_c = self.sensor_model.estimate(np.array(sample.counts, dtype=float), motor)
+        current = np.array([tendons[f].current_a for f in range(3)])
+        h_c = self.sensor_model.estimate(np.array(sample.counts, dtype=float), motor, current)
         return JointState(
             h_c=h_c,
             sensor_t_us=sample.t_us,

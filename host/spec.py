@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 DEG = math.pi / 180.0
 
@@ -282,6 +283,26 @@ def joint_limits(spec: GripperSpec | None = None) -> tuple[np.ndarray, np.ndarra
         lo[s : s + N_FLEXION] = spec.flexion_lower
         hi[s : s + N_FLEXION] = spec.flexion_upper
     return lo, hi
+
+
+def joint2_take_up(q2: ArrayLike, spec: GripperSpec | None = None) -> np.ndarray:
+    """Tendon taken up by joint 2 from q2 = 0 to q2 (m, batched): the integral of
+    its moment arm over the four-bar's cam (`FourBarSpec`). Not linear in q2,
+    which is why the sensor model takes it as a term of its own."""
+    spec = spec or DEFAULT_SPEC
+    fb = spec.four_bar
+    r_max = spec.joint_pulley_radii[1]
+    width = fb.cam_full - fb.cam_start
+
+    def arm_integral(q: np.ndarray) -> np.ndarray:  # of the smoothstep, past 1 linear
+        x = np.clip((q - fb.cam_start) / width, 0.0, None)
+        inside = x * x * x - 0.5 * x**4
+        return width * np.where(x >= 1.0, 0.5 + (x - 1.0), inside)
+
+    q = np.asarray(q2, dtype=float)
+    return fb.moment_arm_min * q + (r_max - fb.moment_arm_min) * (
+        arm_integral(q) - arm_integral(np.zeros(()))
+    )
 
 
 DEFAULT_SPEC = GripperSpec()

@@ -166,7 +166,7 @@ class Recording:
 
     counts: list[np.ndarray] = field(default_factory=list)  # (8,) raw filtered counts
     motor: list[np.ndarray] = field(default_factory=list)  # (3,) rad
-    current: list[np.ndarray] = field(default_factory=list)  # (3,) A (not used by eq. 1)
+    current: list[np.ndarray] = field(default_factory=list)  # (3,) A: the tendon's stretch
     palm: list[np.ndarray] = field(default_factory=list)  # camera_M_palm_tracker
     links: dict[tuple[int, int], list[np.ndarray]] = field(default_factory=dict)
     truth: list[np.ndarray] = field(default_factory=list)  # simulator ground truth h_c
@@ -454,7 +454,7 @@ def joint_errors(
     if "sim_true_h_c" not in data:
         raise CalibrationSessionError("the recording has no simulator ground truth")
     sel = slice(None) if rows is None else rows
-    est = model.estimate(data["counts"][sel], data["motor"][sel])
+    est = model.estimate(data["counts"][sel], data["motor"][sel], data["current"][sel])
     err = np.degrees(np.abs(est - data["sim_true_h_c"][sel]))
     if err.size == 0:
         raise CalibrationSessionError("no samples selected")

@@ -471,9 +471,16 @@ def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = pri
         if not Path(config.sensor_model).is_file():
             raise FileNotFoundError(f"no sensor model {config.sensor_model}")
         return config.sensor_model
+    from rpgrip.host.files import FileFormatError
+    from rpgrip.host.sensor_model import SensorModel
+
     out = config.work_dir / f"sensor_model_seed{config.seed}.json"
     if out.is_file():
-        return str(out)
+        try:
+            SensorModel.load(out)
+            return str(out)
+        except FileFormatError as exc:  # an older SDK's model: calibrate again
+            log(f"the sensor model in the work folder does not load ({exc}): calibrating again")
     log("calibrating the gripper's sensor model (trackers on the links, eq. 2)")
     t0 = time.perf_counter()
     (r,) = run_jobs("calibrate", [{"out": str(out), "seed": config.seed}], workers=1,

@@ -79,6 +79,7 @@ from rpgrip.host.spec import (
     URDF_JOINT_NAMES,
     GripperSpec,
     flexion_index,
+    joint2_take_up,
     rp_index,
 )
 from rpgrip.host.tendon_drive import DriveConfig
@@ -110,15 +111,9 @@ def joint2_moment_arm(q2: float, spec: GripperSpec = DEFAULT_SPEC) -> float:
 
 
 def joint2_tendon_length(q2: float, spec: GripperSpec = DEFAULT_SPEC) -> float:
-    """Tendon taken up by joint 2 from q2 = 0 to q2 (m): the integral of its arm."""
-    fb = spec.four_bar
-    r_max = spec.joint_pulley_radii[1]
-    width = fb.cam_full - fb.cam_start
-
-    def g(q: float) -> float:
-        return width * _smoothstep_integral((q - fb.cam_start) / width)
-
-    return fb.moment_arm_min * q2 + (r_max - fb.moment_arm_min) * (g(q2) - g(0.0))
+    """Tendon taken up by joint 2 from q2 = 0 to q2 (m): the integral of its arm
+    (`rpgrip.host.spec.joint2_take_up`, which the sensor model uses too)."""
+    return float(joint2_take_up(q2, spec))
 
 
 def tendon_length(q: Sequence[float], spec: GripperSpec = DEFAULT_SPEC) -> float:

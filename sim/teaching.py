@@ -189,6 +189,9 @@ class DemonstrationRecord:
     verdict: dict[int, str] = field(default_factory=dict)
     rp_locked: dict[int, bool] = field(default_factory=dict)
     h_c_error_deg: float = float("nan")
+    # estimate - truth per joint (14, deg): what the kinaesthetic optimisation
+    # should correct, and so the measure of how much it does
+    h_c_joint_error_deg: list[float] = field(default_factory=list)
     h_w_error_mm: float = float("nan")
     cloud_points: int = 0
     seconds: float = 0.0
@@ -264,7 +267,8 @@ def record_demonstration(
         taught_rec.rp_locked,
     )
     truth = sim.true_joint_angles()
-    rec.h_c_error_deg = float(np.degrees(np.abs(demo.h_c - truth).max()))
+    rec.h_c_joint_error_deg = np.degrees(demo.h_c - truth).round(3).tolist()
+    rec.h_c_error_deg = float(np.abs(rec.h_c_joint_error_deg).max())
     rec.h_w_error_mm = float(np.linalg.norm(demo.h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
     operator._snapshot("grip")
     trial = lift_and_hold(sim, arm, gripper, name)

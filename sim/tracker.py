@@ -18,7 +18,7 @@ fresh at every read, from the seed. `TrackerNoise.off()` turns it off.
     tracker.add((1, 2), robot, finger1_link2, link_M_tracker)
     samples = [tracker.read() for _ in range(n)]   # while the fingers move
     poses = stack(samples)   # {"palm": (n, 4, 4), (1, 2): (n, 4, 4)}
-    fit_from_tracker_poses(counts, motor, poses.pop("palm"), poses)
+    fit_from_tracker_poses(counts, motor, current, poses.pop("palm"), poses)
 
 A link's frame is its URDF frame (pybullet's link frame, index 4 and 5 of
 getLinkState, not the centre of mass); link -1 is the base's URDF frame.

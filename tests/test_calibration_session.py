@@ -37,6 +37,7 @@ GRIPS = [
                     kind="envelope"),
 ]  # fmt: skip
 N_CAL = 6
+PAPER_TERMS = ("motor_rad", "h1", "h2", "one")  # eq. 1 as the paper writes it
 
 
 @pytest.fixture(scope="module")
@@ -63,14 +64,19 @@ def test_calibrated_model_beats_nominal_on_held_out_grips(recording, tmp_path):
     held_rows = np.flatnonzero(recording["grip"] >= N_CAL)
     fit = fit_recording(recording, spread_rows(cal_rows, 120))
     model = SensorModel.load(fit.model.save(tmp_path / "model.json"))
+    paper = fit_recording(recording, spread_rows(cal_rows, 120), terms=PAPER_TERMS).model
     nominal = joint_errors(SensorModel.nominal(), recording, held_rows)
     calibrated = joint_errors(model, recording, held_rows)
     unsensed_nom = nominal["unsensed j3/j4"]
     unsensed_cal = calibrated["unsensed j3/j4"]
-    # The nominal model is far off on stalled grips; the calibrated one must not be.
-    assert unsensed_nom["median"] > 20.0
-    assert unsensed_cal["median"] < 0.5 * unsensed_nom["median"]
+    unsensed_paper = joint_errors(paper, recording, held_rows)["unsensed j3/j4"]
+    # On grips it never saw, the calibrated model beats the drawings' (the
+    # spring shares, the mounting), and eq. 1's linear form without joint 2's
+    # cam and the tendon's stretch (measured: p95 4.7 against 8.2 deg).
+    assert unsensed_cal["p95"] < 0.5 * unsensed_nom["p95"]
     assert unsensed_cal["max"] < unsensed_nom["max"]
+    assert unsensed_cal["p95"] < unsensed_paper["p95"]
+    assert unsensed_cal["median"] < unsensed_paper["median"]
     # The sensed joints stay about as good as the datasheet's gains give.
     assert calibrated["sensed j1/j2"]["median"] < nominal["sensed j1/j2"]["median"] + 1.5
     assert calibrated["rp"]["max"] < 2.0

@@ -22,7 +22,8 @@ def random_pose(rng, rot_deg: float, trans_m: float) -> np.ndarray:
 def tracked(rng, truth: SensorModel, n: int, offsets, palm_offset, noise_m: float):
     counts = rng.uniform(250, 800, (n, N_SENSORS))
     motor = rng.uniform(0.5, 3.0, (n, 3))
-    h = truth.estimate(counts, motor)
+    current = rng.uniform(0.0, 2.0, (n, 3))
+    h = truth.estimate(counts, motor, current)
     cam_palm = np.stack([random_pose(rng, 30, 0.2) for _ in range(n)])
     cam_palm[:, :3, 3] += [0, 0, 0.6]
     palm_obs = cam_palm @ palm_offset
@@ -31,7 +32,7 @@ def tracked(rng, truth: SensorModel, n: int, offsets, palm_offset, noise_m: floa
         t = cam_palm @ finger_link_poses(finger, h)[:, link] @ off
         t[:, :3, 3] += rng.normal(0, noise_m, (n, 3))
         links[(finger, link)] = t
-    return counts, motor, palm_obs, links
+    return counts, motor, current, palm_obs, links
 
 
 def test_tracker_fit_recovers_joint_angles():
@@ -53,12 +54,14 @@ def test_tracker_fit_recovers_joint_angles():
     assert fit.rms_position < 0.002
     counts = rng.uniform(250, 800, (200, N_SENSORS))
     motor = rng.uniform(0.5, 3.0, (200, 3))
-    err = np.abs(fit.model.estimate(counts, motor) - truth.estimate(counts, motor))
-    start = np.abs(nominal.estimate(counts, motor) - truth.estimate(counts, motor))
+    current = rng.uniform(0.0, 2.0, (200, 3))
+    readings = (counts, motor, current)
+    err = np.abs(fit.model.estimate(*readings) - truth.estimate(*readings))
+    start = np.abs(nominal.estimate(*readings) - truth.estimate(*readings))
     assert np.median(err) < 1.5 * DEG
     assert np.median(err) < 0.3 * np.median(start)
-    tips = [fingertip_position(f, fit.model.estimate(counts, motor)) for f in range(3)]
-    true_tips = [fingertip_position(f, truth.estimate(counts, motor)) for f in range(3)]
+    tips = [fingertip_position(f, fit.model.estimate(*readings)) for f in range(3)]
+    true_tips = [fingertip_position(f, truth.estimate(*readings)) for f in range(3)]
     tip_err = np.linalg.norm(np.stack(tips) - np.stack(true_tips), axis=-1)
     assert np.median(tip_err) < 0.003  # fingertips within 3 mm
 
@@ -67,11 +70,11 @@ def test_tracker_fit_rejects_bad_input():
     rng = np.random.default_rng(8)
     model = SensorModel.nominal()
     offsets = {(0, 4): np.eye(4)}
-    counts, motor, palm, links = tracked(rng, model, 20, offsets, np.eye(4), 0.0)
+    counts, motor, current, palm, links = tracked(rng, model, 20, offsets, np.eye(4), 0.0)
     links[(0, 4)][3, 0, 3] = np.nan
     with pytest.raises(CalibrationError, match="finite"):
-        fit_from_tracker_poses(counts, motor, palm, links)
+        fit_from_tracker_poses(counts, motor, current, palm, links)
     with pytest.raises(CalibrationError, match="no tracked"):
-        fit_from_tracker_poses(counts, motor, palm, {})
+        fit_from_tracker_poses(counts, motor, current, palm, {})
     with pytest.raises(CalibrationError, match="finger must be"):
-        fit_from_tracker_poses(counts, motor, palm, {(5, 0): links[(0, 4)]})
+        fit_from_tracker_poses(counts, motor, current, palm, {(5, 0): links[(0, 4)]})

@@ -110,7 +110,7 @@ def test_the_linear_model_of_unsensed_joints_has_a_real_error(tmp_path):
                 counts = np.array([counts_from_millivolts(v) for v in sensors(0.0)], dtype=float)
                 motor = np.array(physics.snapshot.winding)
                 truth.append(physics.true_joint_angles())
-                estimate.append(model.estimate(counts, motor))
+                estimate.append(model.estimate(counts, motor, np.zeros(3)))
         error = np.abs(np.array(estimate) - np.array(truth))
         sensed = list(SENSOR_JOINTS)
         unsensed = [flexion_index(m, j) for m in range(3) for j in (3, 4)]
