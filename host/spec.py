@@ -297,12 +297,11 @@ def joint2_take_up(q2: ArrayLike, spec: GripperSpec | None = None) -> np.ndarray
     def arm_integral(q: np.ndarray) -> np.ndarray:  # of the smoothstep, past 1 linear
         x = np.clip((q - fb.cam_start) / width, 0.0, None)
         inside = x * x * x - 0.5 * x**4
-        return width * np.where(x >= 1.0, 0.5 + (x - 1.0), inside)
+        return np.asarray(width * np.where(x >= 1.0, 0.5 + (x - 1.0), inside))
 
     q = np.asarray(q2, dtype=float)
-    return fb.moment_arm_min * q + (r_max - fb.moment_arm_min) * (
-        arm_integral(q) - arm_integral(np.zeros(()))
-    )
+    rise = arm_integral(q) - arm_integral(np.zeros(()))
+    return np.asarray(fb.moment_arm_min * q + (r_max - fb.moment_arm_min) * rise)
 
 
 DEFAULT_SPEC = GripperSpec()
