@@ -285,6 +285,16 @@ def joint_limits(spec: GripperSpec | None = None) -> tuple[np.ndarray, np.ndarra
     return lo, hi
 
 
+def cam_arm_integral(q2: ArrayLike, spec: GripperSpec | None = None) -> np.ndarray:
+    """The integral of joint 2's cam ramp (its moment arm's smoothstep, linear past
+    `cam_full`) from the cam's start to q2 (rad, batched; 0 before the cam)."""
+    fb = (spec or DEFAULT_SPEC).four_bar
+    width = fb.cam_full - fb.cam_start
+    x = np.clip((np.asarray(q2, dtype=float) - fb.cam_start) / width, 0.0, None)
+    inside = x * x * x - 0.5 * x**4
+    return np.asarray(width * np.where(x >= 1.0, 0.5 + (x - 1.0), inside))
+
+
 def joint2_take_up(q2: ArrayLike, spec: GripperSpec | None = None) -> np.ndarray:
     """Tendon taken up by joint 2 from q2 = 0 to q2 (m, batched): the integral of
     its moment arm over the four-bar's cam (`FourBarSpec`). Not linear in q2,
@@ -292,15 +302,8 @@ def joint2_take_up(q2: ArrayLike, spec: GripperSpec | None = None) -> np.ndarray
     spec = spec or DEFAULT_SPEC
     fb = spec.four_bar
     r_max = spec.joint_pulley_radii[1]
-    width = fb.cam_full - fb.cam_start
-
-    def arm_integral(q: np.ndarray) -> np.ndarray:  # of the smoothstep, past 1 linear
-        x = np.clip((q - fb.cam_start) / width, 0.0, None)
-        inside = x * x * x - 0.5 * x**4
-        return np.asarray(width * np.where(x >= 1.0, 0.5 + (x - 1.0), inside))
-
     q = np.asarray(q2, dtype=float)
-    rise = arm_integral(q) - arm_integral(np.zeros(()))
+    rise = cam_arm_integral(q, spec) - cam_arm_integral(0.0, spec)
     return np.asarray(fb.moment_arm_min * q + (r_max - fb.moment_arm_min) * rise)
 
 

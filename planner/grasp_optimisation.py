@@ -560,7 +560,8 @@ def generate_grasps(
     # those, the ones meeting the enclosure rule first (the rule costs more than
     # the screen's contact term, so it sees only the shortlist).
     ts = time.perf_counter()
-    g, h_w, h_c = _draw_seeds(grasps, queries, usable, hand, max(seed_pool, n_samples), rng)
+    rep.seeds = max(seed_pool, n_samples)
+    g, h_w, h_c = _draw_seeds(grasps, queries, usable, hand, rep.seeds, rng)
     if g.shape[0] > n_samples:
         links = hand.world_link_poses(h_w, h_c)
         screen = obj.contact(g, links, nearest=SCREEN_NEAREST) + obj.config(g, h_c)
@@ -569,7 +570,6 @@ def generate_grasps(
         key = np.where(meets, screen[rows], screen[rows] - _UNENCLOSED_PENALTY)
         rows = rows[_best_per_grasp(g[rows], key, n_samples)]
         g, h_w, h_c = g[rows], h_w[rows], h_c[rows]
-    rep.seeds = int(max(seed_pool, n_samples))
     score = obj.terms(g, h_w, h_c)[0]
     rep.seed_best = float(score.max())
     rep.seed_median = float(np.median(score))

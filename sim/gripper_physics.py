@@ -78,6 +78,7 @@ from rpgrip.host.spec import (
     N_RP,
     URDF_JOINT_NAMES,
     GripperSpec,
+    cam_arm_integral,
     flexion_index,
     joint2_take_up,
     rp_index,
@@ -91,15 +92,6 @@ from rpgrip.sim.devices.plant import MOTORS, FirstOrderPlant, PlantCommand, Plan
 def _smoothstep(x: float) -> float:
     x = min(1.0, max(0.0, x))
     return x * x * (3.0 - 2.0 * x)
-
-
-def _smoothstep_integral(x: float) -> float:
-    """Integral of smoothstep from 0 to x (x clipped below at 0, linear past 1)."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 0.5 + (x - 1.0)
-    return x * x * x - 0.5 * x * x * x * x
 
 
 def joint2_moment_arm(q2: float, spec: GripperSpec = DEFAULT_SPEC) -> float:
@@ -199,7 +191,7 @@ class _StepConstants:
             cam_start=fb.cam_start,
             cam_width=width,
             arm_min=fb.moment_arm_min,
-            g0=width * _smoothstep_integral((0.0 - fb.cam_start) / width),
+            g0=float(cam_arm_integral(0.0, spec)),
             pre1=pre[0], pre2=pre[1], pre3=pre[2], pre4=pre[3],
             k1=stiff[0], k2=stiff[1], k3=stiff[2], k4=stiff[3],
             backstop_k=fb.backstop_stiffness,

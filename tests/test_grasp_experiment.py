@@ -19,6 +19,7 @@ from rpgrip.sim.objects import parse_object_line
 OUTCOMES = {"held", "slipped", "dropped", "collision", "no feasible grasp", "approach failed",
             "RP not locked", "lift failed", "reconfiguration failed",
             "grip not settled"}  # fmt: skip
+GRIPPED = {"held", "slipped", "dropped", "collision", "lift failed"}  # after the grip
 
 
 def test_one_demonstration_one_object_one_trial(tmp_path):
@@ -49,7 +50,9 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     assert trial["seconds"]["plan"] > 0 and trial["seconds"]["total"] > trial["seconds"]["plan"]
     if trial["reason"] != "no feasible grasp":
         assert trial["grasp_name"] == "grasp4"
-        assert len(trial["snapshots"]) >= 1
+    # The first snapshot is taken at the grip: a trial that ended before it (the
+    # approach, the reconfiguration, a grip that did not settle or latch) has none.
+    assert bool(trial["snapshots"]) == (trial["reason"] in GRIPPED), trial
 
     s = report["summary"]["optimised"]
     assert s["trials"] == 1 and s["successes"] == int(trial["success"])
