@@ -38,6 +38,18 @@ side (the four-bar's backstop yields); deeper, it lands on the object and pushes
 it away before the grip. A planned grasp may intrude at most `max_intrusion`
 (half the link thickness).
 
+A finger inside the object's outline: a rim or wall pinch puts the thumb into
+a cup, and its contact models then relate it to an inner wall. Seen by those
+models alone, the far face of any solid object is an "inner wall" too, so such
+a grasp matches a brick with the thumb beside it, where it is a pinch at the
+gap and depth of a thin wall (the mug rim pinch, placed by ground truth, held
+none of the test set's 60 object-poses). A finger is inside when its open
+fingertip, seen along the approach, lies at least `inside_margin` within the
+outline of the seen points (their convex hull in the plane across the
+approach); a finger that was inside in its demonstration (`TrainedGrasp.
+inside`) must be inside in a planned grasp (`inside`). On a solid object such a
+finger comes down on top of it, which the sweep rule below refuses.
+
 And the open hand must end above the support: its clearance is the height of
 its lowest point (any link box) over the support plane. The planner scores the
 closed posture, whose fingertips curl up; the open fingers are straight and
@@ -66,6 +78,13 @@ DEFAULT_TOLERANCE = 0.002  # m a planned grasp may sit shallower than its demons
 # margin (5 mm) and 1 mm for the support plane estimated from the cloud.
 DEFAULT_CLEARANCE = 0.006
 _CHUNK_POINTS = 2_000_000  # poses x points per numpy block (memory bound)
+# m: a fingertip this far inside the outline is inside. The taught rim and wall
+# pinches have the thumb 27-32 mm in; the envelopes' fingertips are 1-9 mm
+# outside, and up to 8 mm in once the kinaesthetic optimisation has moved them.
+DEFAULT_INSIDE_MARGIN = 0.010
+_OUTLINE_DIRECTIONS = np.stack(
+    [np.cos(np.arange(32) * np.pi / 16), np.sin(np.arange(32) * np.pi / 16)], axis=1
+)  # (K, 2): the outline is sampled every 11.25 deg
 
 
 class EnclosureError(PlannerError):
@@ -117,6 +136,7 @@ class EnclosureCheck:
         self.half_section = 0.5 * np.array([spec.body.link_thickness, spec.body.link_width])
         self.max_intrusion = 0.5 * float(spec.body.link_thickness)
         self.min_clearance = DEFAULT_CLEARANCE
+        self.inside_margin = DEFAULT_INSIDE_MARGIN
         self.hand = HandModel.from_spec(spec)
 
     def depth(self, h_w: ArrayLike) -> FloatArray:
@@ -180,6 +200,41 @@ class EnclosureCheck:
         )
         return np.asarray(lowest.min(axis=-1) - float(p0 @ n0))
 
+    def inside_depth(self, h_w: ArrayLike, h_c: ArrayLike) -> FloatArray:
+        """How far (m) each open fingertip lies inside the seen points' outline,
+        seen along the approach (< 0: outside), at wrist poses h_w (..., 4, 4)
+        and the RP setting of h_c (..., 14) -> (..., N_FINGERS)."""
+        hw = np.asarray(h_w, dtype=np.float64)
+        lead = hw.shape[:-2]
+        hw = hw.reshape(-1, 4, 4)
+        hc = np.broadcast_to(np.asarray(h_c, dtype=np.float64), (*lead, N_JOINTS))
+        hc = hc.reshape(-1, N_JOINTS)
+        out = np.empty((hw.shape[0], N_FINGERS))
+        step = max(1, _CHUNK_POINTS // (len(_OUTLINE_DIRECTIONS) * self.points.shape[0]))
+        for s in range(0, hw.shape[0], step):
+            out[s : s + step] = self._inside_depth(hw[s : s + step], hc[s : s + step])
+        return out.reshape(*lead, N_FINGERS)
+
+    def inside(self, h_w: ArrayLike, h_c: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each open fingertip is at least `inside_margin` inside the
+        outline (`inside_depth`) -> (..., N_FINGERS)."""
+        return np.asarray(self.inside_depth(h_w, h_c) >= self.inside_margin)
+
+    def _inside_depth(self, hw: FloatArray, hc: FloatArray) -> FloatArray:
+        # The outline's support function h(u) = max_j p_j . u, sampled over
+        # directions u: a tip t lies min_u (h(u) - t . u) inside the points'
+        # convex outline (negative: outside, by at least that much).
+        support = (self._local(hw)[..., :2] @ _OUTLINE_DIRECTIONS.T).max(axis=1)  # (n, K)
+        open_hc = np.zeros_like(hc)
+        open_hc[:, :N_RP] = hc[:, :N_RP]
+        poses = self.hand.link_poses(open_hc)  # (n, L, 4, 4) palm_T_link
+        out = np.empty((hw.shape[0], N_FINGERS))
+        for m in range(N_FINGERS):
+            tip_link = poses[:, self.hand.link_index(f"f{m}_l4")]
+            tip = tip_link[:, :2, 3] + tip_link[:, :2, 2] * self.spec.link_lengths[-1]
+            out[:, m] = (support - tip @ _OUTLINE_DIRECTIONS.T).min(axis=1)
+        return out
+
     def _intrusion(self, hw: FloatArray, hc: FloatArray) -> FloatArray:
         local = self._local(hw)
         open_hc = np.zeros_like(hc)
@@ -228,6 +283,19 @@ class EnclosureCheck:
             return np.where(any_inside, self.reach - mid, -np.inf)
 
 
+def demonstration_inside(
+    cloud: ArrayLike,
+    h_w: ArrayLike,
+    h_c: ArrayLike,
+    *,
+    spec: GripperSpec = DEFAULT_SPEC,
+) -> tuple[int, ...]:
+    """The fingers whose open fingertip lay inside the object's outline in a
+    demonstration (wrist pose h_w, RP setting of h_c) on its own cloud."""
+    flags = EnclosureCheck(cloud, spec=spec).inside(h_w, h_c)
+    return tuple(int(m) for m in np.flatnonzero(flags))
+
+
 def demonstration_enclosure(
     cloud: ArrayLike,
     h_w: ArrayLike,
@@ -247,5 +315,6 @@ __all__ = [
     "EnclosureCheck",
     "EnclosureError",
     "demonstration_enclosure",
+    "demonstration_inside",
     "open_reach",
 ]

@@ -58,6 +58,7 @@ from rpgrip.host.motor_command import MotorCommand
 from rpgrip.host.spec import (
     DEFAULT_SPEC,
     DEG,
+    N_FINGERS,
     N_JOINTS,
     GripperSpec,
 )
@@ -189,13 +190,15 @@ class ConfigurationModel:
 class TrainedGrasp:
     """One learned grasp: contact models, C^g, the motor command, a name, and how
     deep the object sat between the open fingers in its demonstration
-    (`rpgrip.planner.enclosure`; None: no depth rule)."""
+    (`rpgrip.planner.enclosure`; None: no depth rule), and which fingers were
+    inside the object's outline there (a thumb in a cup: `EnclosureCheck.inside`)."""
 
     contacts: GraspContactModels
     config: ConfigurationModel
     motor: MotorCommand
     name: str = "grasp"
     enclosure: float | None = None  # m
+    inside: tuple[int, ...] = ()  # fingers inside the object's outline
 
 
 def learn_grasp(
@@ -474,7 +477,8 @@ def generate_grasps(
     hand's approach cuts the seen surface at most `enclosure.max_intrusion`, it
     ends at least `enclosure.min_clearance` above the support, some seen point
     lies between its fingers and, for a grasp that learned an enclosure depth,
-    it reaches that depth less `enclosure_tolerance` (m): one that meets the
+    it reaches that depth less `enclosure_tolerance` (m) and a grasp's fingers
+    that were inside the object's outline are inside it: one that meets the
     rule may not anneal out of it, and in every ranking one that does not comes
     after all that do (a constraint, like arm reach: eq. 6's values are unchanged).
     """
@@ -539,6 +543,13 @@ def generate_grasps(
         [-np.inf if tg.enclosure is None else tg.enclosure - enclosure_tolerance for tg in grasps]
     )
 
+    # A finger inside the object's outline in a demonstration must be inside in a
+    # planned grasp: per grasp which fingers, and whether it has any.
+    inside_mask = np.zeros((len(grasps), N_FINGERS), dtype=bool)
+    for k, tg in enumerate(grasps):
+        inside_mask[k, list(tg.inside)] = True
+    needs_inside: NDArray[np.bool_] = np.asarray(inside_mask.any(axis=1))
+
     def encloses(gi: NDArray[np.intp], poses: FloatArray, cfg: FloatArray) -> NDArray[np.bool_]:
         if enclosure is None:
             return np.ones(gi.shape[0], dtype=bool)
@@ -550,6 +561,11 @@ def generate_grasps(
         deep = np.isfinite(need[gi]) & out
         if deep.any():
             out[deep] = enclosure.depth(poses[deep]) >= need[gi[deep]]
+        held_in = needs_inside[gi] & out
+        if held_in.any():
+            rows = np.flatnonzero(held_in)
+            flags = enclosure.inside(poses[rows], cfg[rows])
+            out[rows] = np.all(flags | ~inside_mask[gi[rows]], axis=1)
         return out
 
     def rank_key(s_: FloatArray, ok_: NDArray[np.bool_]) -> FloatArray:

@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from rpgrip.host.files import FileFormatError, read_npz, write_npz_atomic
 from rpgrip.host.finger_kinematics import fingers_oppose
 from rpgrip.host.motor_command import MotorCommand
-from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_JOINTS, N_RP, GripperSpec
+from rpgrip.host.spec import DEFAULT_SPEC, DEG, N_FINGERS, N_JOINTS, N_RP, GripperSpec
 from rpgrip.planner.collision_model import SoftCollisionModel
 from rpgrip.planner.contact_model import (
     DEFAULT_DELTA,
@@ -41,7 +41,11 @@ from rpgrip.planner.contact_model import (
 )
 from rpgrip.planner.demonstration import Demonstration
 from rpgrip.planner.density import ObjectDensity
-from rpgrip.planner.enclosure import EnclosureCheck, demonstration_enclosure
+from rpgrip.planner.enclosure import (
+    EnclosureCheck,
+    demonstration_enclosure,
+    demonstration_inside,
+)
 from rpgrip.planner.errors import DensityError, PlannerError
 from rpgrip.planner.features import (
     DEFAULT_RADIUS,
@@ -182,6 +186,7 @@ def _grasp_meta(g: TrainedGrasp) -> dict[str, Any]:
         "name": g.name,
         "motor": _motor_meta(g.motor),
         "enclosure": g.enclosure,
+        "inside": list(g.inside),
         "missing": list(g.contacts.missing),
         "models": [
             {
@@ -233,12 +238,18 @@ def _grasp_from(i: int, gm: dict[str, Any], data: dict[str, Any]) -> TrainedGras
     enclosure = gm.get("enclosure")  # absent in models saved before the rule
     if enclosure is not None and not np.isfinite(enclosure):
         raise ModelError(f"grasp {i}: enclosure depth must be finite or null, got {enclosure}")
+    inside = gm.get("inside", [])  # absent in models saved before the rule
+    if not isinstance(inside, list) or any(
+        isinstance(m, bool) or not isinstance(m, int) or not 0 <= m < N_FINGERS for m in inside
+    ):
+        raise ModelError(f"grasp {i}: inside must list finger numbers 0..2, got {inside!r}")
     return TrainedGrasp(
         contacts,
         config,
         _motor_from(gm["motor"]),
         str(gm["name"]),
         None if enclosure is None else float(enclosure),
+        tuple(inside),
     )
 
 
@@ -318,8 +329,9 @@ def learn_model(
     60/60 hold nothing without the thumb.
     support_height: the world height of the surface the demonstrated objects stood
     on (normal +z); each grasp then keeps its demonstration's enclosure depth
-    (`rpgrip.planner.enclosure`), which planning with a support holds it to.
-    None: no depth rule.
+    (`rpgrip.planner.enclosure`) and the fingers its demonstration had inside
+    the object's outline (judged on the whole scan), which planning with a
+    support holds it to. None: no depth rule.
     views: learn from each demonstration's first `views` views only
     (`Demonstration.first_views`; 1: the single view a test object is seen
     from); None: all of them. Which fingers touch (min_fingers, opposition) is
@@ -364,7 +376,9 @@ def learn_model(
         if support_height is not None:
             plane = ((0.0, 0.0, float(support_height)), (0.0, 0.0, 1.0))
             depth = demonstration_enclosure(d.cloud, h_w, plane=plane, spec=spec)
-            grasp = dataclasses.replace(grasp, enclosure=depth)
+            # Inside the outline is judged on the whole scan, as touching is below.
+            inside = demonstration_inside(scans[i].cloud, h_w, h_c, spec=spec)
+            grasp = dataclasses.replace(grasp, enclosure=depth, inside=inside)
         # Which fingers touch the object is a fact of the demonstration, not of
         # what one view saw: a single view hides the fingers on the far side of
         # an envelope (the plum, cup and ball envelopes kept contact models on one

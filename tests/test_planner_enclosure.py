@@ -17,6 +17,7 @@ from rpgrip.planner.enclosure import (
     EnclosureCheck,
     EnclosureError,
     demonstration_enclosure,
+    demonstration_inside,
     open_reach,
 )
 from rpgrip.planner.features import compute_features
@@ -62,6 +63,18 @@ def _box(size: tuple[float, float, float] = (0.08, 0.06, 0.03), step: float = 0.
             nrm.append(n)
     p = np.concatenate(pts) + np.array([0.0, 0.0, h[2]])
     return _seen(p, np.concatenate(nrm))
+
+
+def _cup(radius: float = 0.035, height: float = 0.08, step: float = 0.002) -> np.ndarray:
+    """An open cylinder's wall (no floor: the crop may take a thin one), as seen."""
+    th = np.arange(0.0, 2 * np.pi, step / radius)
+    z = np.arange(0.0, height, step)
+    t, zz = np.meshgrid(th, z)
+    ring = np.c_[np.cos(t.ravel()), np.sin(t.ravel())]
+    p = np.c_[radius * ring, zz.ravel()]
+    outer = _seen(p, np.c_[ring, np.zeros(len(ring))])
+    inner = _seen(p * [0.95, 0.95, 1.0], np.c_[-ring, np.zeros(len(ring))])
+    return np.concatenate([outer, inner])
 
 
 def _top_down(point: np.ndarray, depth: float, tilt_deg: float = 0.0) -> np.ndarray:
@@ -281,3 +294,54 @@ def test_plan_on_a_table_keeps_the_demonstrated_depth() -> None:
     bad[0, 2] = np.nan
     with pytest.raises(PlannerError):
         plan_grasps(model, cloud, camera=cam, support=bad, rng=np.random.default_rng(8), **FAST)
+
+
+def test_a_fingertip_inside_the_seen_outline() -> None:
+    """Seen along the approach, the thumb's open fingertip is inside a cup's wall
+    when the palm is moved off the cup's axis away from the thumb (the rim pinch);
+    centred on the cup, or with the thumb beside a box, no fingertip is."""
+    cup = EnclosureCheck(_cup())
+    thumb_in = cup.inside(np.stack([_top_down(np.array([x, 0.0, 0.06]), 0.06)
+                                    for x in (-0.03, -0.05)]), np.zeros(14))  # fmt: skip
+    assert thumb_in.tolist() == [[True, False, False]] * 2
+    assert not cup.inside(_top_down(np.array([0.0, 0.0, 0.06]), 0.06), np.zeros(14)).any()
+    box = EnclosureCheck(_box((0.03, 0.03, 0.03)))
+    # The thumb's fingertip is 38 mm along palm +x (world +x here); the box's face
+    # at x = -15 mm. How far inside is measured (the thinned cloud's points lie
+    # within a few mm of the faces); inside takes `inside_margin` of it.
+    for palm_x, want in ((-0.061, -0.008), (-0.046, 0.007), (-0.038, 0.015)):
+        pose = _top_down(np.array([palm_x, 0.0, 0.03]), 0.03)
+        depth = box.inside_depth(pose, np.zeros(14))
+        assert depth[0] == pytest.approx(want, abs=0.004), (palm_x, depth)
+        assert (depth[1:] < 0).all()
+        assert box.inside(pose, np.zeros(14)).tolist() == [want >= box.inside_margin, False, False]
+    hw = np.stack([_top_down(np.array([-0.03, 0.0, 0.06]), 0.06)] * 2).reshape(2, 1, 4, 4)
+    assert cup.inside(hw, np.zeros(14)).shape == (2, 1, 3)
+    assert demonstration_inside(_cup(), hw[0, 0], np.zeros(14)) == (0,)
+
+
+def test_a_finger_inside_in_its_demonstration_is_inside_in_every_plan() -> None:
+    """A grasp whose thumb was inside the outline is only returned with the thumb
+    inside it; on a cloud where no pose has it there (a ball, whose outline the
+    thumb cannot enter without landing on it), none is returned."""
+    hand = HandModel.from_spec()
+    cup = _cup()
+    feats = compute_features(cup, EYE)
+    # the thumb's open fingertip 5 mm inside the wall at x = -33 mm, 3 cm up
+    demo_pose = _top_down(np.array([-0.066, 0.0, 0.09]), 0.08)
+    grasp = learn_grasp(feats, demo_pose, np.zeros(14), hand, MOTOR, name="rim")
+    ruled = dataclasses.replace(grasp, inside=(0,))
+    check = EnclosureCheck(cup, plane=TABLE)
+    out = generate_grasps([ruled], feats, hand, np.random.default_rng(3), enclosure=check,
+                          **FAST)  # fmt: skip
+    assert out
+    flags = check.inside(np.stack([c.h_w for c in out]), np.stack([c.h_c for c in out]))
+    assert flags[:, 0].all()
+    ball = _sphere(0.025)
+    ball_feats = compute_features(ball, EYE)
+    with pytest.raises(NoFeasibleGraspError):
+        generate_grasps([ruled], ball_feats, hand, np.random.default_rng(3),
+                        enclosure=EnclosureCheck(ball, plane=TABLE), **FAST)  # fmt: skip
+    free = generate_grasps([grasp], ball_feats, hand, np.random.default_rng(3),
+                           enclosure=EnclosureCheck(ball, plane=TABLE), **FAST)  # fmt: skip
+    assert free  # without the rule the same grasp is placed on the ball

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -196,6 +197,29 @@ def test_enclosure_depth_is_learned_saved_and_checked(tmp_path: Path) -> None:
     np.savez(bad, meta=np.array(json.dumps(meta)), **ruled.arrays())
     with pytest.raises(ModelFileError, match="enclosure"):
         GraspModel.load(bad)
+
+
+def test_fingers_inside_the_outline_are_learned_saved_and_checked(tmp_path: Path) -> None:
+    """Which fingers a demonstration had inside the object's outline is learned with
+    the support's height (none, for the thumb pad on the ellipsoid), survives a
+    round trip, a file from before the rule loads with none, and a bad list is
+    refused."""
+    ruled = learn_model([_demo()], optimise=False, support_height=0.0)[0]
+    assert ruled.grasps[0].inside == ()
+    thumb_in = GraspModel((dataclasses.replace(ruled.grasps[0], inside=(0,)),))
+    back = GraspModel.load(thumb_in.save(tmp_path / "in.npz"))
+    assert back.grasps[0].inside == (0,)
+    meta = thumb_in.metadata()
+    del meta["grasps"][0]["inside"]
+    old = tmp_path / "old.npz"
+    np.savez(old, meta=np.array(json.dumps(meta)), **thumb_in.arrays())
+    assert GraspModel.load(old).grasps[0].inside == ()
+    for bad_value in ([3], ["thumb"], 0):
+        meta["grasps"][0]["inside"] = bad_value
+        bad = tmp_path / "bad.npz"
+        np.savez(bad, meta=np.array(json.dumps(meta)), **thumb_in.arrays())
+        with pytest.raises(ModelFileError, match="inside"):
+            GraspModel.load(bad)
 
 
 def test_opposition_is_judged_on_the_whole_scan_when_learning_from_one_view() -> None:
