@@ -9,6 +9,7 @@ missing optional piece only fails the subcommand that needs it.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -65,6 +66,24 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    from rpgrip.host.camera_calibration import calibrate_camera
+    from rpgrip.host.sensor_model import SensorModel
+    from rpgrip.host.workcell import WorkCell
+
+    sensor = SensorModel.load(args.sensor_model) if args.sensor_model else None
+    with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
+        if cell.camera is None:
+            print("rpgrip calibrate-camera: the endpoints name no camera (camera_kind)")
+            return 2
+        fix = calibrate_camera(cell.arm, cell.gripper, cell.camera, cell.cell)
+    fix.save(args.out)
+    print(f"camera correction written to {args.out}: the camera was {fix.shift * 1e3:.1f} mm and "
+          f"{math.degrees(fix.turn):.2f} deg off; the seen hand fits its model to "
+          f"{fix.rms * 1e3:.2f} mm rms ({fix.poses} poses, {fix.points} points)")  # fmt: skip
+    return 0
+
+
 def _cmd_cell(args: argparse.Namespace) -> int:
     from rpgrip.host.cell import Cell, default_cell
 
@@ -115,6 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
                      "or palm_tracker (N,4,4) + tracker_f<m>_l<k> (N,4,4)")  # fmt: skip
     cal.add_argument("--out", required=True, help="sensor model JSON to write")
     cal.set_defaults(func=_cmd_calibrate)
+
+    cam = sub.add_parser("calibrate-camera", help="check the depth camera's extrinsics "
+                         "against the arm (the open hand seen at a few poses)")  # fmt: skip
+    cam.add_argument("--endpoints", required=True, help="endpoints JSON with arm and camera")
+    cam.add_argument("--sensor-model", help="sensor model JSON (rpgrip calibrate)")
+    cam.add_argument("--out", required=True, help="camera correction JSON to write "
+                     "(rpgrip grasp / teach --camera-correction)")  # fmt: skip
+    cam.set_defaults(func=_cmd_calibrate_camera)
 
     cell = sub.add_parser("cell", help="write the default work cell file, or check one")
     how = cell.add_mutually_exclusive_group(required=True)

@@ -3,7 +3,9 @@
     with WorkCell.open("e.json", sensor_model=SensorModel.load("sensor.json")) as cell:
         cell.arm        # Arm (planning + the driver), with the cell's obstacles
         cell.gripper    # Gripper on the two serial ports
-        cell.camera     # DepthCamera, or None if the file names none
+        cell.camera     # DepthCamera, or None if the file names none (with
+                        # camera_correction: its captures corrected, see
+                        # rpgrip.host.camera_calibration)
         cell.cell       # the Cell (the file's `cell`, or the default one)
 
 The endpoints file picks each backend (`arm_kind`, `camera_kind`); callers
@@ -20,6 +22,7 @@ from typing import Any
 
 from rpgrip.host.arm_driver import ArmDriver, SimArmDriver
 from rpgrip.host.camera import DepthCamera, open_camera
+from rpgrip.host.camera_calibration import CameraCorrection, CorrectedCamera
 from rpgrip.host.cell import Cell, load_cell
 from rpgrip.host.endpoints import Endpoints, EndpointsError
 from rpgrip.host.gripper import Gripper
@@ -60,10 +63,12 @@ class WorkCell:
         sensor_model: SensorModel | None = None,
         cell: Cell | None = None,
         camera: bool = True,
+        camera_correction: CameraCorrection | None = None,
         **gripper_kwargs: Any,
     ) -> WorkCell:
         """Connect everything the endpoints name (`camera=False`: not the camera).
-        `cell` overrides the file's cell."""
+        `cell` overrides the file's cell; `camera_correction` (`rpgrip
+        calibrate-camera`) corrects every capture of the camera."""
         ends = endpoints if isinstance(endpoints, Endpoints) else Endpoints.load(endpoints)
         the_cell = cell if cell is not None else load_cell(ends.cell)
         stack = contextlib.ExitStack()
@@ -76,6 +81,8 @@ class WorkCell:
             if camera and ends.camera_kind is not None:
                 cam = open_camera(ends.camera_kind, ends.camera_endpoint, the_cell)
                 stack.callback(cam.close)
+                if camera_correction is not None:
+                    cam = CorrectedCamera(cam, camera_correction)
             arm = Arm(driver, obstacles=the_cell.obstacles())
         except BaseException:
             stack.close()

@@ -105,6 +105,13 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _camera_correction(args: argparse.Namespace) -> Any:
+    """The `--camera-correction` file's correction (rpgrip calibrate-camera), or None."""
+    from rpgrip.host.camera_calibration import CameraCorrection
+
+    return CameraCorrection.load(args.camera_correction) if args.camera_correction else None
+
+
 def _cmd_grasp(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -116,7 +123,8 @@ def _cmd_grasp(args: argparse.Namespace) -> int:
 
     model = GraspModel.load(args.model)
     sensor = SensorModel.load(args.sensor_model) if args.sensor_model else None
-    with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
+    fix = _camera_correction(args)
+    with WorkCell.open(args.endpoints, sensor_model=sensor, camera_correction=fix) as cell:
         if cell.camera is None:
             print("rpgrip grasp: the endpoints name no camera (camera_kind)")
             return 2
@@ -144,7 +152,8 @@ def _cmd_teach(args: argparse.Namespace) -> int:
         rp = (float(args.rp[0]), float(args.rp[1]))
     sensor = SensorModel.load(args.sensor_model) if args.sensor_model else None
     operator = ConsoleOperator(args.effort, args.travel, rp)
-    with WorkCell.open(args.endpoints, sensor_model=sensor) as cell:
+    fix = _camera_correction(args)
+    with WorkCell.open(args.endpoints, sensor_model=sensor, camera_correction=fix) as cell:
         demo, record = teach(cell.arm, cell.gripper, cell.camera, operator, cell=cell.cell,
                              object_name=args.object)  # fmt: skip
         if not args.keep_closed:
@@ -209,6 +218,8 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
                        help="endpoints JSON (rpgrip sim --endpoints, or the hardware)")  # fmt: skip
     grasp.add_argument("--model", required=True, help="grasp model .npz (rpgrip learn)")
     grasp.add_argument("--sensor-model", help="sensor model JSON (rpgrip calibrate)")
+    grasp.add_argument("--camera-correction",
+                       help="camera correction JSON (rpgrip calibrate-camera)")  # fmt: skip
     grasp.add_argument("--top", type=int, default=10, help="ranked grasps to try for reach")
     grasp.add_argument("--seed", type=int, default=0)
     grasp.add_argument("--json", help="write the attempt (stages, timings, reason) here")
@@ -226,5 +237,7 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
                        help="the RP setting (deg) to ask for")  # fmt: skip
     teach.add_argument("--object", default="", help="the training object's name")
     teach.add_argument("--sensor-model", help="sensor model JSON (rpgrip calibrate)")
+    teach.add_argument("--camera-correction",
+                       help="camera correction JSON (rpgrip calibrate-camera)")  # fmt: skip
     teach.add_argument("--keep-closed", action="store_true", help="do not open the hand after")
     teach.set_defaults(func=_cmd_teach)

@@ -69,17 +69,18 @@ class GraspExecutionError(RpgripError):
 def capture_object_cloud(
     points: ArrayLike,
     box: tuple[Sequence[float], Sequence[float]] = WORKSPACE_BOX,
+    min_points: int = MIN_OBJECT_POINTS,
 ) -> FloatArray:
     """The points of a world-frame cloud inside the workspace box (the table top,
     the fixture, the cage and the robot fall outside). Non-finite points (no
-    depth) are dropped; EmptyCloudError if fewer than MIN_OBJECT_POINTS are left."""
+    depth) are dropped; EmptyCloudError if fewer than `min_points` are left."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     lo, hi = np.asarray(box[0], dtype=float), np.asarray(box[1], dtype=float)
     finite = np.isfinite(pts).all(axis=1)
     inside = np.zeros(len(pts), dtype=bool)
     inside[finite] = ((pts[finite] >= lo) & (pts[finite] <= hi)).all(axis=1)
     out = pts[inside]
-    if out.shape[0] < MIN_OBJECT_POINTS:
+    if out.shape[0] < min_points:
         raise EmptyCloudError(
             f"only {out.shape[0]} cloud points inside the workspace box {lo}..{hi}: "
             "no object in view (is the arm in the way, or the camera off?)"

@@ -17,7 +17,16 @@ The steps (paper section V.A):
    hand-guiding or jogging the arm);
 4. the hand closes with the operator's motor command (`Operator.motor_command`);
 5. recorded: h_c from the gripper's sensors through the sensor model, h_w from
-   the arm's measured joints through the kinematics, the cloud, the command.
+   the arm's measured joints through the kinematics, the cloud, the command;
+6. where the object was held: the grip moves a light object (by ground truth in
+   the simulator the training marker 7-16 mm, the cups 3-4 mm), and a cloud
+   scanned before the grip is then that far off the hand it is learned with.
+   The camera looks again with the hand closed (`Operator.look`); the points
+   that are not the hand (`rpgrip.host.camera_calibration.hand_surface`) are
+   registered to the scan, and the scan is moved by what that finds
+   (`follow_object`). A registration that sees too little of the object, fits
+   badly or moves it implausibly far keeps the scan as it was (the record says
+   why).
 
 An `Operator` is the person. `ConsoleOperator` asks one at the terminal
 (`rpgrip teach`); in the simulator a scripted operator plays the person through
@@ -32,8 +41,11 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from rpgrip.host.camera import CameraUnavailable, DepthCamera
+from rpgrip.host.camera_calibration import CameraCalibrationError, hand_surface, register
 from rpgrip.host.cell import Cell, default_cell
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
@@ -79,6 +91,10 @@ class Operator(Protocol):
 
     def motor_command(self, gripper: Gripper) -> MotorCommand: ...
 
+    def look(self, camera: DepthCamera | None, cell: Cell) -> FloatArray | None:
+        """One view of the workspace now (world frame), or None without a camera."""
+        ...
+
 
 def single_view(camera: DepthCamera | None, cell: Cell) -> Scan:
     """One capture of the cell's camera, cropped to the workspace."""
@@ -96,6 +112,15 @@ class TeachingRecord:
     verdict: dict[int, str] = field(default_factory=dict)  # finger -> reached | stalled
     rp_locked: dict[int, bool] = field(default_factory=dict)
     cloud_points: int = 0
+    # `follow_object`: how far the scan was moved to where the object was held
+    # (its points on average, mm; its turn, deg; the motion, world frame), on how
+    # many seen points, and why not if it was not
+    followed_mm: float = 0.0
+    followed_deg: float = 0.0
+    followed: list[list[float]] = field(default_factory=lambda: np.eye(4).tolist())  # 4x4
+    followed_points: int = 0
+    followed_rms_mm: float = float("nan")
+    not_followed: str = ""
 
     @property
     def touching(self) -> list[int]:
@@ -130,7 +155,14 @@ def teach(
     record.verdict = gripper.grasp(command, timeout=GRIP_TIMEOUT)
     record.rp_locked = dict(gripper.rp_locked)
     state = gripper.joint_state()
-    h_w = arm.model.frame_pose(GRASP_FRAME, arm.q, state.h_c)
+    q = arm.q
+    h_w = arm.model.frame_pose(GRASP_FRAME, q, state.h_c)
+    view = operator.look(camera, cell)
+    if view is None:
+        record.not_followed = "no camera to look again"
+    else:
+        view = capture_object_cloud(view, cell.workspace.box, min_points=0)
+        scan = follow_object(scan, view, hand_surface(arm.model, q, state.h_c), record)
     demo = Demonstration(
         cloud=scan.cloud,
         camera=scan.camera if scan.cameras is None else scan.cameras[0],
@@ -142,6 +174,60 @@ def teach(
         object_name=object_name,
     )
     return demo, record
+
+
+FOLLOW_MARGIN = 0.03  # m round the scan's box: where the held object can be seen
+FOLLOW_GATE = 0.03  # m: the registration's first pairing distance
+FOLLOW_HAND_CLEARANCE = 0.006  # m: seen points this close to the hand are the hand
+FOLLOW_MIN_POINTS = 100
+FOLLOW_MAX_RMS = 0.002  # m
+FOLLOW_MAX_SHIFT = 0.03  # m, the scan's points on average: farther, it was pushed, not held
+
+
+def follow_object(scan: Scan, view: FloatArray, hand: FloatArray, record: TeachingRecord) -> Scan:
+    """The scan moved to where the object is in `view` (world points cropped to
+    the workspace, the hand closed on it), found by registering the view's
+    points that are near the scan and not the hand (`hand`: its surface, world)
+    onto the scan; the scan as it was if that sees too little, fits badly or
+    moves it too far (`record` says which, and how far it moved)."""
+    pts = np.asarray(view, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    lo = scan.cloud.min(axis=0) - FOLLOW_MARGIN
+    hi = scan.cloud.max(axis=0) + FOLLOW_MARGIN
+    pts = pts[((pts >= lo) & (pts <= hi)).all(axis=1)]
+    if pts.shape[0]:
+        clear = cKDTree(hand).query(pts, distance_upper_bound=FOLLOW_HAND_CLEARANCE)[0]
+        pts = pts[~np.isfinite(clear)]
+    record.followed_points = int(pts.shape[0])
+    if pts.shape[0] < FOLLOW_MIN_POINTS:
+        record.not_followed = f"{pts.shape[0]} points of the held object seen"
+        return scan
+    try:
+        fit = register([pts], [scan.cloud], start_gate=FOLLOW_GATE)
+    except CameraCalibrationError as exc:
+        record.not_followed = str(exc)
+        return scan
+    back = np.linalg.inv(fit.transform)  # the scan onto the view: the object's motion
+    # How far the scan's points move (a turn about an axis of symmetry, which no
+    # view can see, moves them little).
+    shift = float(np.linalg.norm(scan.cloud @ (back[:3, :3] - np.eye(3)).T + back[:3, 3],
+                                 axis=1).mean())  # fmt: skip
+    turn = float(Rotation.from_matrix(back[:3, :3]).magnitude())
+    record.followed_rms_mm = fit.rms * 1e3
+    if fit.rms > FOLLOW_MAX_RMS or shift > FOLLOW_MAX_SHIFT:
+        record.not_followed = (
+            f"the view fits the scan to {fit.rms * 1e3:.1f} mm rms, its points moved "
+            f"{shift * 1e3:.0f} mm on average"
+        )
+        return scan
+    record.followed_mm, record.followed_deg = shift * 1e3, float(np.degrees(turn))
+    record.followed = back.tolist()
+
+    def move(p: FloatArray) -> FloatArray:
+        return np.asarray(p @ back[:3, :3].T + back[:3, 3])
+
+    cameras = None if scan.cameras is None else move(scan.cameras)
+    return Scan(move(scan.cloud), move(scan.camera), scan.views, cameras)
 
 
 def rigid(t: FloatArray) -> FloatArray:
@@ -178,6 +264,9 @@ class ConsoleOperator:
         scan = single_view(camera, cell)
         self.say(f"rpgrip teach: {len(scan.cloud)} points of the object")
         return scan
+
+    def look(self, camera: DepthCamera | None, cell: Cell) -> FloatArray | None:
+        return None if camera is None else camera.capture().points
 
     def set_rp_joints(self, gripper: Gripper) -> None:
         want = "" if self.rp_deg is None else f" to {self.rp_deg[0]:g}, {self.rp_deg[1]:g} deg"

@@ -44,6 +44,7 @@ def _config(args: argparse.Namespace, objects: list[Any]) -> Any:
         snapshots=args.snapshots,
         demos=Path(args.demos) if args.demos else None,
         sensor_model=args.sensor_model,
+        camera_correction=args.camera_correction,
         ceiling=args.ceiling,
         backend=_backend(args),
         training_views=args.training_views or None,
@@ -152,6 +153,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     config = ExperimentConfig(objects=[], seed=args.seed, workers=args.workers,
                               firmware=args.firmware, work_dir=Path(args.work_dir),
                               grasps=tuple(args.grasps), sensor_model=args.sensor_model,
+                              camera_correction=args.camera_correction,
                               backend=_backend(args))  # fmt: skip
     records = record_training(config)
     print(json.dumps(records, indent=2))
@@ -180,6 +182,12 @@ def _cmd_calibrate_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _camera_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--camera-correction", default="calibrate",
+                   help="'calibrate' (check the camera's extrinsics against the "
+                   "arm once), 'none', or a camera-correction JSON")  # fmt: skip
+
+
 def _common(
     p: argparse.ArgumentParser, work_dir: str, poses: int, snapshots: int, ceiling: bool
 ) -> None:
@@ -197,6 +205,7 @@ def _common(
     p.add_argument("--sensor-model", default="calibrate",
                    help="'calibrate' (run the calibration session once), 'nominal', "
                    "or a sensor-model JSON")  # fmt: skip
+    _camera_option(p)
     p.add_argument("--real-time-factor", type=float, default=None,
                    help="the trials' physics pace (default: TRIAL_REAL_TIME_FACTOR in "
                    "sim/grasp_experiment.py; 1 with --firmware: simavr keeps to the "
@@ -380,6 +389,7 @@ def add_commands(sub: Any, bench_sub: Any) -> None:
     rec.add_argument("--work-dir", default="build/grasp", help="demos go to WORK_DIR/demos")
     rec.add_argument("--sensor-model", default="calibrate",
                      help="'calibrate', 'nominal', or a sensor-model JSON")  # fmt: skip
+    _camera_option(rec)
     _add_backend_options(rec)
     rec.set_defaults(func=_cmd_record)
 

@@ -38,7 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from rpgrip.host.camera_calibration import CameraCorrection
 from rpgrip.host.files import write_json_atomic
+from rpgrip.host.spec import Finger
 from rpgrip.host.workcell import WorkCell
 from rpgrip.planner.grasp_sequence import GraspAttempt, GraspObserver, timed
 from rpgrip.sim.jobs import LOCAL, JobBackend, run_jobs
@@ -81,6 +83,7 @@ class TrialSpec:
     device_seed: int = 0
     sensor_model: str | None = None  # JSON path; None: the nominal model
     real_time_factor: float = 1.0  # the physics' pace while the host waits on it
+    camera_correction: str | None = None  # JSON path; None: the camera as it reports
 
 
 def fingerprint(*arrays: Any) -> str:
@@ -103,16 +106,22 @@ def candidates_fingerprint(candidates: Sequence[Any]) -> str:
     return fingerprint(np.array(rows) if rows else np.zeros((0,)))
 
 
-def host_cell(sim: Any, sensor_model: str | None, camera: bool = False) -> WorkCell:
+def host_cell(
+    sim: Any, sensor_model: str | None, camera: bool = False, camera_correction: str | None = None
+) -> WorkCell:
     """The host side on a running simulator, as on the cell: `WorkCell.open` on
     the simulator's endpoints (the arm with the cell's obstacles, the gripper,
-    and with `camera` the camera), with the sensor model from `sensor_model` (a
-    JSON path; None: nominal). The bus latency the simulator's servos need comes
-    with the endpoints."""
+    and with `camera` the camera, its captures corrected by `camera_correction`,
+    a JSON path), with the sensor model from `sensor_model` (a JSON path; None:
+    nominal). The bus latency the simulator's servos need comes with the
+    endpoints."""
     from rpgrip.host.sensor_model import SensorModel
 
     model = SensorModel.nominal() if sensor_model is None else SensorModel.load(sensor_model)
-    return WorkCell.open(sim.endpoints, sensor_model=model, camera=camera)
+    correction = None if camera_correction is None else CameraCorrection.load(camera_correction)
+    return WorkCell.open(
+        sim.endpoints, sensor_model=model, camera=camera, camera_correction=correction
+    )
 
 
 @contextlib.contextmanager
@@ -251,7 +260,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         snap = Path(spec.snapshot_dir) if spec.snapshot_dir else None
         tag = f"{spec.object_label}_p{spec.pose}_{spec.model_set}"
         eyes = _TrialObserver(sim, name, res, snap, tag)
-        with host_cell(sim, spec.sensor_model, camera=True) as cell:
+        with host_cell(sim, spec.sensor_model, True, spec.camera_correction) as cell:
             assert cell.camera is not None
             try:
                 attempt = grasp_object(
@@ -311,6 +320,7 @@ class RecordSpec:
     snapshot_dir: str | None = None
     device_seed: int = 0
     sensor_model: str | None = None
+    camera_correction: str | None = None
 
 
 def run_record(spec: RecordSpec) -> dict[str, Any]:
@@ -325,10 +335,14 @@ def run_record(spec: RecordSpec) -> dict[str, Any]:
         raise KeyError(f"training object {taught.object!r} is not in objects_train.txt")
     options = SimOptions(scene="train", objects=objects, seed=spec.seed,
                          device_seed=spec.device_seed, firmware=spec.firmware)  # fmt: skip
+    correction = (
+        None if spec.camera_correction is None else CameraCorrection.load(spec.camera_correction)
+    )
     with Simulator(options) as sim, connect_host(sim, spec.sensor_model) as (arm, gripper):
         _, rec = record_demonstration(
-            sim, arm, gripper, taught, spec.out, snapshots=spec.snapshot_dir
-        )
+            sim, arm, gripper, taught, spec.out, snapshots=spec.snapshot_dir,
+            camera_correction=correction,
+        )  # fmt: skip
     return rec.to_dict()
 
 
@@ -378,6 +392,9 @@ class ExperimentConfig:
     # The gripper's sensor model: "calibrate" (a calibration session in the cell,
     # cached in work_dir), "nominal" (uncalibrated), or a JSON file's path.
     sensor_model: str = "calibrate"
+    # The camera's correction: "calibrate" (its extrinsics checked against the arm,
+    # cached in work_dir), "none" (the camera as it reports), or a JSON file's path.
+    camera_correction: str = "calibrate"
     # The trials' physics pace (the firmware in simavr keeps to the wall clock: 1).
     real_time_factor: float = TRIAL_REAL_TIME_FACTOR
     ceiling: bool = True  # place each taught grasp type by ground truth too (cached)
@@ -405,9 +422,10 @@ def record_training(
     snap_dir = config.work_dir / "snapshots" / "demos"
     snap_dir.mkdir(parents=True, exist_ok=True)
     sensor = sensor_model_path(config, log)
+    camera = camera_correction_path(config, log)
     payloads = [
         asdict(RecordSpec(n, config.seed * 1000 + n, str(demo_dir / f"grasp{n}.npz"),
-                          config.firmware, str(snap_dir), config.seed, sensor))
+                          config.firmware, str(snap_dir), config.seed, sensor, camera))
         for n in config.grasps
     ]  # fmt: skip
     bar = Progress(len(payloads), "record")
@@ -460,6 +478,41 @@ def record_training(
 def _done_of(index: Sequence[int], done: Callable[[int, Any], None], k: int, r: Any) -> None:
     """`done` for the k-th job of a re-run of the jobs `index`."""
     done(index[k], r)
+
+
+def camera_correction_path(
+    config: ExperimentConfig, log: Callable[[str], None] = print
+) -> str | None:
+    """The camera correction the cell's host applies (None: the camera as it
+    reports). "calibrate" checks the camera against the arm
+    (`rpgrip.host.camera_calibration`) once per work folder and seed."""
+    if config.camera_correction == "none":
+        return None
+    if config.camera_correction != "calibrate":
+        if not Path(config.camera_correction).is_file():
+            raise FileNotFoundError(f"no camera correction {config.camera_correction}")
+        return config.camera_correction
+    from rpgrip.host.files import FileFormatError
+
+    out = config.work_dir / f"camera_correction_seed{config.seed}.json"
+    if out.is_file():
+        try:
+            CameraCorrection.load(out)
+            return str(out)
+        except FileFormatError as exc:
+            log(f"the camera correction in the work folder does not load ({exc}): checking again")
+    log("checking the camera's extrinsics against the arm (the open hand seen at a few poses)")
+    t0 = time.perf_counter()
+    payload = {"out": str(out), "seed": config.seed, "device_seed": config.seed,
+               "sensor_model": sensor_model_path(config, log)}  # fmt: skip
+    (r,) = run_jobs("camera", [payload], workers=1, timeout=CALIBRATE_TIMEOUT, attempts=2,
+                    backend=config.backend)  # fmt: skip
+    if "crashed" in r:
+        raise RuntimeError(f"the camera check failed: {r['crashed']}")
+    log(f"  camera correction {out}: {r['shift_mm']:.1f} mm, {r['turn_deg']:.2f} deg, "
+        f"fit {r['rms_mm']:.2f} mm rms over {r['poses']} poses "
+        f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    return str(out)
 
 
 def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = print) -> str | None:
@@ -525,6 +578,10 @@ def learn_models(
         )  # fmt: skip
         for k in model.learner.get("skipped", []):
             log(f"  {m}: {k['name']} left out: {k['reason']}")
+        for g in model.grasps:
+            if g.inside:
+                fingers = ", ".join(Finger(f).name.lower() for f in g.inside)
+                log(f"  {m}: {g.name} plans with finger(s) {fingers} inside the object's outline")
         out[m] = str(model.save(config.work_dir / "models" / f"{m}.npz"))
         log(f"  learned the {m} models from {len(demos)} demonstrations "
             f"in {time.perf_counter() - t0:.1f} s -> {out[m]}")  # fmt: skip
@@ -540,6 +597,7 @@ def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[T
     snap_dir = config.work_dir / "snapshots" / "trials"
     specs: list[TrialSpec] = []
     sensor = sensor_model_path(config)
+    camera = camera_correction_path(config)
     for i, obj in enumerate(config.objects):
         for pose in range(config.poses):
             seed = trial_seed(config.seed, i, pose)
@@ -549,7 +607,7 @@ def trial_specs(config: ExperimentConfig, model_paths: dict[str, str]) -> list[T
                     TrialSpec(obj.to_line(), obj.label, pose, seed, m, model_paths[m],
                               config.firmware,
                               str(snap_dir) if k < config.snapshots else None, config.top_k,
-                              config.seed, sensor, config.trial_rtf)
+                              config.seed, sensor, config.trial_rtf, camera)
                 )  # fmt: skip
     return specs
 
@@ -609,11 +667,13 @@ def cached_demonstrations(
     from rpgrip.sim.teaching import TEACHING_VERSION
 
     sensor = sensor_model_path(config, log)
+    camera = camera_correction_path(config, log)
     key = {
         "seed": config.seed,
         "grasps": list(config.grasps),
         "firmware": config.firmware,
         "sensor_model": None if sensor is None else _file_digest(sensor),
+        "camera_correction": None if camera is None else _file_digest(camera),
         "taught": [repr(g) for g in taught_grasps_for(config)],
         "placement": TEACHING_VERSION,
         "objects": [(o.to_line(), collision_shape_key(o.to_line())) for o in object_set("train")],
@@ -658,6 +718,16 @@ def taught_grasps_for(config: ExperimentConfig) -> list[Any]:
     return taught_grasps(list(config.grasps))
 
 
+def _correction_summary(path: str | None) -> dict[str, Any] | None:
+    """The camera correction a run used: its file and size."""
+    if path is None:
+        return None
+    c = CameraCorrection.load(path)
+    return {"file": path, "shift_mm": round(c.shift * 1e3, 2),
+            "turn_deg": round(float(np.degrees(c.turn)), 3),
+            "rms_mm": round(c.rms * 1e3, 2)}  # fmt: skip
+
+
 def _file_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
@@ -672,6 +742,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         or (config.work_dir / f"sensor_model_seed{config.seed}.json").is_file()
     )
     sensor_model_path(config, log)  # the calibration session, if it is not cached
+    camera_correction_path(config, log)  # and the camera's check
     t_calibrate = time.perf_counter() - t0
     demos_cached = False
     if config.demos is not None:
@@ -739,6 +810,7 @@ def run_experiment(config: ExperimentConfig, log: Callable[[str], None] = print)
         "firmware": config.firmware,
         "real_time_factor": config.trial_rtf,
         "sensor_model": sensor_model_path(config),
+        "camera_correction": _correction_summary(camera_correction_path(config)),
         "calibration_cached": calibration_cached,
         "demonstrations_cached": demos_cached,
         "demonstrations": list(records),
@@ -991,6 +1063,28 @@ def plot_summary(summary: dict[str, Any], grasp_names: Sequence[str], path: Path
 
 
 # --- the jobs (rpgrip.sim.jobs runs each in a process of its own) ------------------------
+
+
+def camera_job(payload: dict[str, Any]) -> dict[str, Any]:
+    """Check the cell camera's extrinsics against the arm (`calibrate_camera`) in
+    an empty cell of `seed` (its camera error is the device's, `device_seed`) and
+    save the correction to `out`."""
+    from rpgrip.host.camera_calibration import calibrate_camera
+    from rpgrip.host.motion import seed_planners
+    from rpgrip.planner.execution import CAPTURE_Q
+    from rpgrip.sim.simulator import SimOptions, Simulator
+
+    seed_planners(int(payload["seed"]))
+    options = SimOptions(scene="grasp", objects=[], seed=int(payload["seed"]),
+                         device_seed=int(payload["device_seed"]),
+                         home_q=tuple(CAPTURE_Q))  # fmt: skip
+    with Simulator(options) as sim, host_cell(sim, payload.get("sensor_model"), True) as cell:
+        assert cell.camera is not None
+        correction = calibrate_camera(cell.arm, cell.gripper, cell.camera, cell.cell)
+    correction.save(payload["out"])
+    return {"out": payload["out"], "shift_mm": correction.shift * 1e3,
+            "turn_deg": float(np.degrees(correction.turn)), "rms_mm": correction.rms * 1e3,
+            "poses": correction.poses}  # fmt: skip
 
 
 def trial_job(payload: dict[str, Any]) -> dict[str, Any]:

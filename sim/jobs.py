@@ -53,6 +53,7 @@ JOB_KINDS: dict[str, str] = {
     "record": "rpgrip.sim.grasp_experiment:record_job",
     "ceiling": "rpgrip.sim.ceiling:ceiling_job",
     "calibrate": "rpgrip.sim.calibration_session:calibration_job",
+    "camera": "rpgrip.sim.grasp_experiment:camera_job",
     "selftest": "rpgrip.sim.jobs:selftest_job",
 }
 
@@ -71,13 +72,16 @@ class JobFiles:
 
 JOB_FILES: dict[str, JobFiles] = {
     "trial": JobFiles(
-        reads=("model_path", "sensor_model"),
+        reads=("model_path", "sensor_model", "camera_correction"),
         writes_into=("snapshot_dir",),
         object_line="object_line",
     ),
-    "record": JobFiles(reads=("sensor_model",), writes=("out",), writes_into=("snapshot_dir",)),
+    "record": JobFiles(
+        reads=("sensor_model", "camera_correction"), writes=("out",), writes_into=("snapshot_dir",)
+    ),
     "ceiling": JobFiles(reads=("sensor_model",), object_line="object_line"),
     "calibrate": JobFiles(writes=("out", "data")),
+    "camera": JobFiles(reads=("sensor_model",), writes=("out",)),
     "selftest": JobFiles(reads=("read",), writes=("write",), writes_into=("write_into",)),
 }
 

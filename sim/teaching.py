@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from rpgrip.host.camera_calibration import CameraCorrection
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
 from rpgrip.host.motor_command import MotorCommand
@@ -50,7 +51,7 @@ from rpgrip.sim.scenes import TABLE_TOP_Z, Pose
 from rpgrip.sim.simulator import Simulator
 
 TURNTABLE_VIEWS = 4  # training clouds: the object scanned from four sides
-TEACHING_VERSION = 4  # bump when the scripted operator places, grips or records differently
+TEACHING_VERSION = 5  # bump when the scripted operator places, grips or records differently
 FINGER_LENGTH = sum(DEFAULT_SPEC.link_lengths)  # m, palm plane to fingertip, open
 # m, open fingertips above the table at the lowest: the planner's clearance rule
 # with 1 mm to spare, so that every taught grasp meets the rule it teaches.
@@ -193,6 +194,18 @@ class DemonstrationRecord:
     # should correct, and so the measure of how much it does
     h_c_joint_error_deg: list[float] = field(default_factory=list)
     h_w_error_mm: float = float("nan")
+    # How far the grip (and the approach) moved the object from where it was
+    # scanned, by ground truth: the demonstration's cloud is that much off the
+    # hand it is learned with (issue 15, point 4).
+    object_moved_mm: float = float("nan")
+    object_turned_deg: float = float("nan")
+    # what teaching found of that motion and moved the cloud by (`follow_object`)
+    followed_mm: float = 0.0
+    not_followed: str = ""
+    # how far the learned-from cloud's points are from the object where it was
+    # held, on average (mm; the camera's own error aside)
+    cloud_error_mm: float = float("nan")
+    scan_error_mm: float = float("nan")  # the same of the scan as it was, not followed
     cloud_points: int = 0
     seconds: float = 0.0
 
@@ -213,13 +226,24 @@ class ScriptedOperator:
         views: int = TURNTABLE_VIEWS,
         snapshots: str | Path | None = None,
         log: Callable[[str], None] = lambda _m: None,
+        camera_correction: CameraCorrection | None = None,
     ) -> None:
         self.sim, self.name, self.taught, self.views = sim, name, taught, views
         self.snapshots, self.log = snapshots, log
+        self.correction = camera_correction or CameraCorrection.identity()
 
     def scan(self, camera: Any, cell: Any) -> Scan:
         cloud, view_of_point, cameras = turntable_cloud(self.sim, self.name, self.views)
-        return Scan(cloud, cameras[0], view_of_point, cameras)
+        # the cell's camera correction, as the host applies it to every capture
+        fix = self.correction
+        return Scan(fix.apply(cloud), fix.apply(cameras[0]), view_of_point, fix.apply(cameras))
+
+    def look(self, camera: Any, cell: Any) -> np.ndarray:
+        """The cell camera's view now (the hand closed on the object), corrected."""
+        with self.sim.locked() as world:
+            if world.camera is None:
+                raise RuntimeError(f"scene {world.scene_name!r} has no camera")
+            return self.correction.apply(world.camera.point_cloud())
 
     def set_rp_joints(self, gripper: Gripper) -> None:
         self.sim.turn_rp_joints_by_hand([float(np.radians(a)) for a in self.taught.rp_deg])
@@ -252,24 +276,40 @@ def record_demonstration(
     views: int = TURNTABLE_VIEWS,
     snapshots: str | Path | None = None,
     log: Callable[[str], None] = lambda _m: None,
+    camera_correction: CameraCorrection | None = None,
 ) -> tuple[Demonstration | None, DemonstrationRecord]:
     """Teach `taught` in `sim` through the SDK's `teach` with the scripted
     operator, check it by ground truth, and record it (saved to `out` if given;
-    PNGs of the grip and the lift into the folder `snapshots` if given)."""
+    PNGs of the grip and the lift into the folder `snapshots` if given). The
+    scan is corrected by `camera_correction` (the cell's, if it has one)."""
     t0 = time.perf_counter()
     rec = DemonstrationRecord(taught.name, taught.object)
     name = sim.object_names()[0]
-    operator = ScriptedOperator(sim, name, taught, views, snapshots, log)
+    operator = ScriptedOperator(sim, name, taught, views, snapshots, log, camera_correction)
+    scanned_at = sim.object_pose(name)
     demo, taught_rec = teach(arm, gripper, None, operator, object_name=taught.object)
+    held_at = sim.object_pose(name)
     rec.cloud_points, rec.verdict, rec.rp_locked = (
         taught_rec.cloud_points,
         taught_rec.verdict,
         taught_rec.rp_locked,
     )
+    rec.followed_mm, rec.not_followed = taught_rec.followed_mm, taught_rec.not_followed
     truth = sim.true_joint_angles()
     rec.h_c_joint_error_deg = np.degrees(demo.h_c - truth).round(3).tolist()
     rec.h_c_error_deg = float(np.abs(rec.h_c_joint_error_deg).max())
     rec.h_w_error_mm = float(np.linalg.norm(demo.h_w[:3, 3] - sim.palm_pose()[:3, 3]) * 1e3)
+    rec.object_moved_mm = float(np.linalg.norm(held_at[:3, 3] - scanned_at[:3, 3]) * 1e3)
+    # where the (followed) cloud's points are against where the object is: the
+    # scan's points moved by the true motion and by the followed one
+    truth_motion = held_at @ np.linalg.inv(scanned_at)
+    followed = np.asarray(taught_rec.followed)
+    before = demo.cloud @ np.linalg.inv(followed)[:3, :3].T + np.linalg.inv(followed)[:3, 3]
+    true_at = before @ truth_motion[:3, :3].T + truth_motion[:3, 3]
+    rec.cloud_error_mm = float(np.linalg.norm(demo.cloud - true_at, axis=1).mean() * 1e3)
+    rec.scan_error_mm = float(np.linalg.norm(before - true_at, axis=1).mean() * 1e3)
+    turn = Rotation.from_matrix(held_at[:3, :3] @ scanned_at[:3, :3].T)
+    rec.object_turned_deg = float(np.degrees(turn.magnitude()))
     operator._snapshot("grip")
     trial = lift_and_hold(sim, arm, gripper, name)
     operator._snapshot("lifted")
@@ -279,7 +319,9 @@ def record_demonstration(
         rec.path = str(demo.save(out))
     rec.seconds = time.perf_counter() - t0
     log(f"   {rec.reason}; h_c estimate within {rec.h_c_error_deg:.1f} deg, "
-        f"{rec.cloud_points} cloud points")  # fmt: skip
+        f"{rec.cloud_points} cloud points, the object moved {rec.object_moved_mm:.1f} mm "
+        f"and turned {rec.object_turned_deg:.1f} deg in the grip, followed "
+        f"{rec.followed_mm:.1f} mm {rec.not_followed}")  # fmt: skip
     return demo, rec
 
 

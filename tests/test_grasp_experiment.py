@@ -33,9 +33,14 @@ def test_one_demonstration_one_object_one_trial(tmp_path):
     )  # fmt: skip
     report = run_experiment(config, log=lambda _m: None)
 
+    # The camera was checked against the arm (seed 0's extrinsic error: 11.5 mm at
+    # the workspace), and the plum's scan followed to where the hand holds it.
+    fix = report["camera_correction"]
+    assert 8.0 < fix["shift_mm"] < 15.0 and fix["rms_mm"] < 2.0, fix
     (demo,) = report["demonstrations"]
     assert demo["held"], demo  # the taught grasp itself lifts and holds its object
     assert demo["cloud_points"] > 100
+    assert demo["not_followed"] == "" and demo["cloud_error_mm"] < 3.0, demo
     assert demo["verdict"] == {"0": "stalled", "1": "stalled", "2": "stalled"}
 
     (trial,) = report["trials"]

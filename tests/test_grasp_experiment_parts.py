@@ -118,7 +118,7 @@ def test_a_grasp_that_did_not_hold_is_taught_again_and_left_out_if_it_never_hold
 
     monkeypatch.setattr(jobs, "run_job", teach)
     config = ExperimentConfig(objects=[], grasps=(1, 2, 3), workers=1, work_dir=tmp_path,
-                              sensor_model="nominal")  # fmt: skip
+                              sensor_model="nominal", camera_correction="none")  # fmt: skip
     records = record_training(config, log=lambda _m: None)
     assert sorted(seeds) == [1, 2, 3, 102, 103, 103, 202, 203]  # a crash is run twice
     assert [r["held"] for r in records] == [True, True, False]

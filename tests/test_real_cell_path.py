@@ -203,3 +203,22 @@ def test_a_second_search_follows_a_first_that_finds_no_feasible_grasp(taught, mo
     assert res.searches == 2, res
     if res.reason != "no feasible grasp":  # the second search's own verdict may be that
         assert res.candidates > 0 and res.rank is not None and res.grasp == 0, res
+
+
+def test_rpgrip_calibrate_camera_on_the_simulators_endpoints(tmp_path: Path) -> None:
+    """`rpgrip calibrate-camera` shows the hand to the simulator's camera (its
+    extrinsics carry the seed's error) and writes the correction that `rpgrip
+    teach` and `rpgrip grasp` take."""
+    from rpgrip.host.camera_calibration import CameraCorrection
+
+    extra = ["--scene", "grasp", "--object", OBJECT, "--seed", "0", "--realtime-factor", "2"]
+    with rpgrip_endpoints("sim", tmp_path / "e.json", extra=extra):
+        run = subprocess.run(
+            [*CLI, "calibrate-camera", "--endpoints", str(tmp_path / "e.json"),
+             "--out", str(tmp_path / "camera.json")],
+            capture_output=True, text=True, timeout=400,
+        )  # fmt: skip
+    assert run.returncode == 0, run.stdout + run.stderr
+    fix = CameraCorrection.load(tmp_path / "camera.json")
+    assert fix.shift > 0.003 and fix.rms < 0.002 and fix.poses >= 3, run.stdout
+    assert "camera correction written to" in run.stdout
