@@ -87,11 +87,23 @@ class KinaestheticError(PlannerError):
 
 @dataclass(frozen=True)
 class Neighbourhood:
-    """The epsilon neighbourhood of a demonstration (eq. 8a): bounds on the change."""
+    """The epsilon neighbourhood of a demonstration (eq. 8a): bounds on the change.
 
-    max_translation: float = 0.010  # m, palm origin, world frame
-    max_rotation: float = 10.0 * DEG  # rad, palm orientation
-    max_joint: float = 12.0 * DEG  # rad, per flexion joint
+    As large as what the demonstration can get wrong, no larger: the optimum of
+    eq. 8 is not the truth (contact mass grows as links hug or enter the seen
+    surface), so room beyond the errors only moves the demonstration away from
+    what the hand did. With the camera checked against the arm
+    (`rpgrip.host.camera_calibration`: about 1 mm left) and the cloud followed to
+    where the grip moved the object (`planner.teaching.follow_object`: 1-5 mm
+    left), the hand sits within a few mm of the cloud; the sensor model's
+    unsensed joints are within 6.6 deg (p95, the calibration session). With the
+    earlier 10 mm, 10 deg (2.4 cm at the fingertips) and 12 deg, the optimised
+    models held 13/60 on seed 0 against 30/60 estimated once the camera was
+    exact."""
+
+    max_translation: float = 0.003  # m, palm origin, world frame
+    max_rotation: float = 2.0 * DEG  # rad, palm orientation
+    max_joint: float = 6.0 * DEG  # rad, per flexion joint
     hold_rp: bool = True  # RP joints held at their demonstrated angle
 
     def __post_init__(self) -> None:

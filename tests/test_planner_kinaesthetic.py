@@ -50,8 +50,9 @@ def features() -> SurfaceFeatures:
 
 @pytest.fixture(scope="module")
 def away(features: SurfaceFeatures, hand: HandModel) -> KinaestheticResult:
-    """Demonstration 4 mm off the surface (a sensor-model error)."""
-    return optimise_demonstration(features, _shifted(0.004), np.zeros(14), hand, seed=3, **FAST)
+    """Demonstration 2.5 mm off the surface (a calibration error, within the
+    default neighbourhood's 3 mm)."""
+    return optimise_demonstration(features, _shifted(0.0025), np.zeros(14), hand, seed=3, **FAST)
 
 
 @pytest.fixture(scope="module")
