@@ -80,6 +80,10 @@ class CameraCalibrationError(RpgripError):
     """The camera's extrinsics could not be checked, or are too far off to correct."""
 
 
+class RegistrationError(RpgripError):
+    """Seen points cannot be registered onto a model: too few of them lie near it."""
+
+
 @dataclass(frozen=True)
 class CameraCorrection:
     """world_M_reported: takes a point the camera reported in the world to where it
@@ -267,7 +271,7 @@ def register(
     `start_gate`, then 3x the median distance, at least `min_gate`: outliers and
     other bodies drop out) and solves for the transform of all of them at once."""
     if len(seen) != len(models) or not seen:
-        raise CameraCalibrationError("register needs one model per seen cloud")
+        raise RegistrationError("register needs one model per seen cloud")
     trees = [cKDTree(m) for m in models]
     t = np.eye(4)
     gate = start_gate
@@ -283,9 +287,8 @@ def register(
             dist.append(d[keep])
         a, b, d_all = np.concatenate(src), np.concatenate(dst), np.concatenate(dist)
         if a.shape[0] < 3:
-            raise CameraCalibrationError(
-                f"only {a.shape[0]} seen points lie within {gate * 1e3:.0f} mm of the hand's "
-                "model: the hand is not where the camera looks, or the extrinsics are far off"
+            raise RegistrationError(
+                f"only {a.shape[0]} seen points lie within {gate * 1e3:.0f} mm of the model"
             )
         rms, inliers = float(np.sqrt(np.mean(d_all**2))), int(a.shape[0])
         step = _kabsch(a, b)
@@ -358,9 +361,9 @@ def calibrate_camera(
     and fit the correction that takes the seen hand onto its model; refused
     (CameraCalibrationError) if it is too large, fits badly or sees too little."""
     gripper.open()
+    arm.set_hand(gripper.joint_state().h_c)  # the open hand the arm carries
     seen, models, facing, skipped = [], [], 0, []
     for pose in poses if poses is not None else calibration_poses(cell):
-        arm.set_hand(gripper.joint_state().h_c)
         try:
             arm.move_to(pose)
         except (PlanningFailed, ExecutionFailed) as exc:
@@ -385,7 +388,13 @@ def calibrate_camera(
             f"the arm reached {len(seen)} of the calibration poses, {facing} of them with the "
             f"palm up (at least {MIN_POSES}, one up, needed; " + "; ".join(skipped[:2]) + ")"
         )
-    fit = register(seen, models)
+    try:
+        fit = register(seen, models)
+    except RegistrationError as exc:
+        raise CameraCalibrationError(
+            f"the seen hand does not fit its model ({exc}): the hand is not where the camera "
+            "looks, or the extrinsics are far off"
+        ) from exc
     out = CameraCorrection(fit.transform, fit.rms, fit.inliers, len(seen),
                            time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))  # fmt: skip
     if fit.rms > MAX_RMS:
@@ -406,6 +415,7 @@ __all__ = [
     "CameraCorrection",
     "CorrectedCamera",
     "Registration",
+    "RegistrationError",
     "calibrate_camera",
     "calibration_poses",
     "hand_surface",

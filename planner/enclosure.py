@@ -227,10 +227,9 @@ class EnclosureCheck:
         support = (self._local(hw)[..., :2] @ _OUTLINE_DIRECTIONS.T).max(axis=1)  # (n, K)
         open_hc = np.zeros_like(hc)
         open_hc[:, :N_RP] = hc[:, :N_RP]
-        poses = self.hand.link_poses(open_hc)  # (n, L, 4, 4) palm_T_link
         out = np.empty((hw.shape[0], N_FINGERS))
         for m in range(N_FINGERS):
-            tip_link = poses[:, self.hand.link_index(f"f{m}_l4")]
+            tip_link = finger_link_poses(m, open_hc, self.spec)[:, -1]  # (n, 4, 4) palm_T_l4
             tip = tip_link[:, :2, 3] + tip_link[:, :2, 2] * self.spec.link_lengths[-1]
             out[:, m] = (support - tip @ _OUTLINE_DIRECTIONS.T).min(axis=1)
         return out

@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from rpgrip.host.camera import CameraUnavailable, DepthCamera
-from rpgrip.host.camera_calibration import CameraCalibrationError, hand_surface, register
+from rpgrip.host.camera_calibration import RegistrationError, hand_surface, register
 from rpgrip.host.cell import Cell, default_cell
 from rpgrip.host.gripper import Gripper
 from rpgrip.host.motion import Arm
@@ -204,7 +204,7 @@ def follow_object(scan: Scan, view: FloatArray, hand: FloatArray, record: Teachi
         return scan
     try:
         fit = register([pts], [scan.cloud], start_gate=FOLLOW_GATE)
-    except CameraCalibrationError as exc:
+    except RegistrationError as exc:
         record.not_followed = str(exc)
         return scan
     back = np.linalg.inv(fit.transform)  # the scan onto the view: the object's motion

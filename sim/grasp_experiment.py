@@ -480,68 +480,79 @@ def _done_of(index: Sequence[int], done: Callable[[int, Any], None], k: int, r: 
     done(index[k], r)
 
 
+def _calibration_file(
+    choice: str,
+    off: str,
+    out: Path,
+    load: Callable[[Path], object],
+    make: Callable[[], None],
+    what: str,
+    log: Callable[[str], None],
+) -> str | None:
+    """A cell calibration the run uses: None for `off`, a given file's path, or
+    for "calibrate" the work folder's `out`, made by `make` unless it is there and
+    loads (a file an older SDK wrote is made again)."""
+    if choice == off:
+        return None
+    if choice != "calibrate":
+        if not Path(choice).is_file():
+            raise FileNotFoundError(f"no {what} {choice}")
+        return choice
+    from rpgrip.host.files import FileFormatError
+
+    if out.is_file():
+        try:
+            load(out)
+            return str(out)
+        except FileFormatError as exc:
+            log(f"the {what} in the work folder does not load ({exc}): making it again")
+    make()
+    return str(out)
+
+
 def camera_correction_path(
     config: ExperimentConfig, log: Callable[[str], None] = print
 ) -> str | None:
     """The camera correction the cell's host applies (None: the camera as it
     reports). "calibrate" checks the camera against the arm
     (`rpgrip.host.camera_calibration`) once per work folder and seed."""
-    if config.camera_correction == "none":
-        return None
-    if config.camera_correction != "calibrate":
-        if not Path(config.camera_correction).is_file():
-            raise FileNotFoundError(f"no camera correction {config.camera_correction}")
-        return config.camera_correction
-    from rpgrip.host.files import FileFormatError
-
     out = config.work_dir / f"camera_correction_seed{config.seed}.json"
-    if out.is_file():
-        try:
-            CameraCorrection.load(out)
-            return str(out)
-        except FileFormatError as exc:
-            log(f"the camera correction in the work folder does not load ({exc}): checking again")
-    log("checking the camera's extrinsics against the arm (the open hand seen at a few poses)")
-    t0 = time.perf_counter()
-    payload = {"out": str(out), "seed": config.seed, "device_seed": config.seed,
-               "sensor_model": sensor_model_path(config, log)}  # fmt: skip
-    (r,) = run_jobs("camera", [payload], workers=1, timeout=CALIBRATE_TIMEOUT, attempts=2,
-                    backend=config.backend)  # fmt: skip
-    if "crashed" in r:
-        raise RuntimeError(f"the camera check failed: {r['crashed']}")
-    log(f"  camera correction {out}: {r['shift_mm']:.1f} mm, {r['turn_deg']:.2f} deg, "
-        f"fit {r['rms_mm']:.2f} mm rms over {r['poses']} poses "
-        f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
-    return str(out)
+
+    def check() -> None:
+        log("checking the camera's extrinsics against the arm (the open hand seen at a few poses)")
+        t0 = time.perf_counter()
+        payload = {"out": str(out), "seed": config.seed, "device_seed": config.seed,
+                   "sensor_model": sensor_model_path(config, log)}  # fmt: skip
+        (r,) = run_jobs("camera", [payload], workers=1, timeout=CALIBRATE_TIMEOUT, attempts=2,
+                        backend=config.backend)  # fmt: skip
+        if "crashed" in r:
+            raise RuntimeError(f"the camera check failed: {r['crashed']}")
+        log(f"  camera correction {out}: {r['shift_mm']:.1f} mm, {r['turn_deg']:.2f} deg, "
+            f"fit {r['rms_mm']:.2f} mm rms over {r['poses']} poses "
+            f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+
+    return _calibration_file(config.camera_correction, "none", out, CameraCorrection.load,
+                             check, "camera correction", log)  # fmt: skip
 
 
 def sensor_model_path(config: ExperimentConfig, log: Callable[[str], None] = print) -> str | None:
     """The sensor model the cell's gripper uses (None: nominal). "calibrate" runs the
     calibration session (`rpgrip calibrate-sim`) once per work folder and seed."""
-    if config.sensor_model == "nominal":
-        return None
-    if config.sensor_model != "calibrate":
-        if not Path(config.sensor_model).is_file():
-            raise FileNotFoundError(f"no sensor model {config.sensor_model}")
-        return config.sensor_model
-    from rpgrip.host.files import FileFormatError
     from rpgrip.host.sensor_model import SensorModel
 
     out = config.work_dir / f"sensor_model_seed{config.seed}.json"
-    if out.is_file():
-        try:
-            SensorModel.load(out)
-            return str(out)
-        except FileFormatError as exc:  # an older SDK's model: calibrate again
-            log(f"the sensor model in the work folder does not load ({exc}): calibrating again")
-    log("calibrating the gripper's sensor model (trackers on the links, eq. 2)")
-    t0 = time.perf_counter()
-    (r,) = run_jobs("calibrate", [{"out": str(out), "seed": config.seed}], workers=1,
-                    timeout=CALIBRATE_TIMEOUT, attempts=2, backend=config.backend)  # fmt: skip
-    if "crashed" in r:
-        raise RuntimeError(f"the calibration session failed: {r['crashed']}")
-    log(f"  sensor model {out} ({time.perf_counter() - t0:.0f} s)")
-    return str(out)
+
+    def calibrate() -> None:
+        log("calibrating the gripper's sensor model (trackers on the links, eq. 2)")
+        t0 = time.perf_counter()
+        (r,) = run_jobs("calibrate", [{"out": str(out), "seed": config.seed}], workers=1,
+                        timeout=CALIBRATE_TIMEOUT, attempts=2, backend=config.backend)  # fmt: skip
+        if "crashed" in r:
+            raise RuntimeError(f"the calibration session failed: {r['crashed']}")
+        log(f"  sensor model {out} ({time.perf_counter() - t0:.0f} s)")
+
+    return _calibration_file(config.sensor_model, "nominal", out, SensorModel.load, calibrate,
+                             "sensor model", log)  # fmt: skip
 
 
 def learn_models(

@@ -17,6 +17,7 @@ from rpgrip.host.camera_calibration import (
     CameraCalibrationError,
     CameraCorrection,
     CorrectedCamera,
+    RegistrationError,
     calibrate_camera,
     calibration_poses,
     hand_surface,
@@ -61,7 +62,7 @@ def test_the_fit_finds_the_error_the_hand_was_seen_with(model: ArmModel) -> None
     probe = np.array([[0.0, 0.0, 0.03], [0.1, 0.1, 0.2]])
     assert np.abs(_apply(fit.transform @ np.linalg.inv(error), probe) - probe).max() < 5e-4
     assert fit.rms < 0.0015  # the noise, the strays left out
-    with pytest.raises(CameraCalibrationError, match="within"):
+    with pytest.raises(RegistrationError, match="within"):
         register([seen[0] + 1.0], [models[0]])  # nothing near the model
 
 
@@ -145,3 +146,24 @@ def test_the_poses_look_at_the_hand_from_above_and_face_the_camera() -> None:
     assert np.allclose(angle, 15.0, atol=1e-6)
     for p in poses:
         assert np.allclose(p[:3, :3].T @ p[:3, :3], np.eye(3), atol=1e-9)
+
+
+def test_a_check_whose_poses_the_arm_cannot_reach_is_refused() -> None:
+    """An arm that reaches none of the poses (here: every plan fails) gives a
+    typed refusal naming why, not a correction fitted to nothing."""
+    from types import SimpleNamespace
+
+    from rpgrip.host.motion import PlanningFailed
+
+    class Unreachable:
+        def set_hand(self, h_c: np.ndarray) -> None:
+            pass
+
+        def move_to(self, pose: np.ndarray) -> None:
+            raise PlanningFailed("IK for grasp_frame: no solution", "ik")
+
+    gripper = SimpleNamespace(open=lambda: None,
+                              joint_state=lambda: SimpleNamespace(h_c=np.zeros(14)))  # fmt: skip
+    cam = _Camera(np.zeros((10, 3)))
+    with pytest.raises(CameraCalibrationError, match=r"reached 0 of the calibration poses.*IK"):
+        calibrate_camera(Unreachable(), gripper, cam, default_cell())  # type: ignore[arg-type]

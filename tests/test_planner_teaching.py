@@ -73,8 +73,7 @@ def test_a_view_that_cannot_follow_leaves_the_scan_as_it_was() -> None:
     for view, hand, why in (
         (block[:40], np.zeros((1, 3)) + 1.0, "points of the held object seen"),  # too little
         (block.copy(), block, "points of the held object seen"),  # all hand
-        (_moved(_motion((0.0, 0.0, 0.0), 0.0), block)
-         + np.random.default_rng(0).normal(scale=0.006, size=block.shape),
+        (block + np.random.default_rng(0).normal(scale=0.006, size=block.shape),
          np.zeros((1, 3)) + 1.0, "mm rms"),  # a view that fits badly
     ):  # fmt: skip
         record = TeachingRecord()
