@@ -359,9 +359,16 @@ def learn_model(
     for i, d in enumerate(demos):
         name = names[i] if names is not None else f"{i}:{d.object_name}"
         feats = demonstration_features(d, voxel_size=voxel_size, radius=radius)
+        whole = feats
+        if d is not scans[i]:  # learned from some of its views
+            whole = demonstration_features(scans[i], voxel_size=voxel_size, radius=radius)
         h_w, h_c = d.h_w, d.h_c
         if optimise:
-            res = optimise_demonstration(feats, h_w, h_c, hand, seed=seed + i, name=name)
+            # The hand is moved against the whole scan: one view hides the far
+            # side, and against it the optimisation pulls the hand onto what is
+            # seen (the cup envelope's thumb 2 cm into the cup, the marker pinch
+            # left with one contact model, on the thumb).
+            res = optimise_demonstration(whole, h_w, h_c, hand, seed=seed + i, name=name)
             results.append(res)
             h_w, h_c = res.h_w, res.h_c
         try:
@@ -386,7 +393,6 @@ def learn_model(
         # scan; the contact models stay those of the views learned from.
         touching: tuple[ContactModel, ...] = grasp.contacts.models
         if demos[i] is not scans[i]:  # learned from some of its views
-            whole = demonstration_features(scans[i], voxel_size=voxel_size, radius=radius)
             try:
                 poses = hand.world_link_poses(h_w, h_c)
                 touching = learn_contact_models(whole, poses, hand).models

@@ -242,3 +242,21 @@ def test_opposition_is_judged_on_the_whole_scan_when_learning_from_one_view() ->
     seen_once = Demonstration(two.cloud[:n], CAMERA, two.h_w, two.h_c, MOTOR, "one ball")
     with pytest.raises(ModelError, match="1 finger"):
         learn_model([seen_once], **kw)
+
+
+def test_the_kinaesthetic_optimisation_moves_the_hand_against_the_whole_scan() -> None:
+    """Learned from one view, the demonstration's hand is still optimised against
+    the whole scan: view 0 sees the ball on finger 1's pad only, and against it
+    finger 2's ball, on the far side, would not exist (the optimisation would
+    pull the hand onto what one view saw). Both pads keep their contact mass."""
+    two = _fingertips_demo(0.0)
+    n = two.cloud.shape[0] // 2  # f1's ball first, then f2's
+    views = np.repeat([0, 1], [n, two.cloud.shape[0] - n])
+    scan = Demonstration(two.cloud, CAMERA, two.h_w, two.h_c, MOTOR, "two balls",
+                         views=views, cameras=np.array([CAMERA, CAMERA]))  # fmt: skip
+    _, results = learn_model([scan], optimise=True, views=1)
+    (res,) = results
+    mass = dict(zip(res.link_names, res.masses_before, strict=True))
+    assert mass["f1_l4"] > 0 and mass["f2_l4"] > 0, mass
+    after = dict(zip(res.link_names, res.masses_after, strict=True))
+    assert after["f2_l4"] > 0.5 * mass["f2_l4"], (mass, after)
