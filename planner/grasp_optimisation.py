@@ -18,22 +18,29 @@ query densities Q_i (eq. 5) of its links are built; then
 
    (floor_i: far below any kernel's peak, so a link off its density costs a
    bounded amount instead of -inf, and annealing moves can still recover).
-   What is annealed and ranked is the score, J with its contact term per
-   modelled link: sum_i(...) * n_mean / n_g (n_g: the grasp's contact models,
-   n_mean: their mean over the grasps), the log of the query densities'
-   geometric mean per link in an average grasp's units. Eq. 6's raw product
-   favours whichever grasp has most links (each log Q_i of a touching link is
-   positive): the five-link cup wall pinch outranked the racquetball envelope
-   and the mug rim pinch on their own training clouds. (Scaling all of J, as
-   this module once did, multiplies the configuration term too, ~20 nats for
-   every grasp, and lets a one-link grasp win.) Candidates carry both. The
+   What is annealed and ranked is the score, J with its contact term as
+   evidence: sum_i(...) * sqrt(n_mean / n_g) (n_g: the grasp's contact models,
+   n_mean: their mean over the grasps). A sum of n_g link terms spreads as
+   sqrt(n_g), so this compares grasps of different link counts on the scale of
+   their evidence. Eq. 6's raw product favours whichever grasp has most links
+   (each log Q_i of a touching link is positive): the five-link cup wall pinch
+   outranked the racquetball envelope and the mug rim pinch on their own
+   training clouds. The mean per link (n_mean / n_g) favours the fewest: the
+   best of many candidates of a two-link grasp lies far above its typical fit,
+   and the converging pinch, modelled on its two fingertips alone, ranked
+   first on 11 of the 20 test objects, fruit and cups among them. (Scaling all
+   of J, as this module once did, multiplies the configuration term too, ~20
+   nats for every grasp, and lets a one-link grasp win.) Candidates carry
+   both. The
    enclosure rule below is what stops an envelope (or a pinch) from being
    placed over an object;
 3. staged simulated annealing over all samples at once (numpy batches):
    Metropolis moves of h_w position, h_w orientation (about the palm origin)
    and h_c, with a temperature and step sizes falling geometrically; at the end
-   of each stage only the best `keep` fraction (by the best state each sample
-   has reached) goes on. The best score over the stages is monotone;
+   of each stage only the best `keep` fraction of each grasp's samples (by the
+   best state each has reached) goes on: grasps are compared in the final
+   ranking only, not while their samples still climb. The best score over the
+   stages is monotone;
 4. rank (by score), optional arm feasibility filter (h_w) -> bool, the top K, distinct:
    a candidate within 1 cm and 20 degrees of a better one of its grasp is left
    out (the arm reaches all copies of a peak or none).
@@ -235,7 +242,7 @@ class GraspCandidate:
     enclosure: float = float("nan")  # m, its enclosure depth (nan: not checked)
     intrusion: float = float("nan")  # m, its open hand's sweep cut into the seen surface
     clearance: float = float("nan")  # m, its open hand over the support (inf: none known)
-    score: float = float("nan")  # what ranked it: log_contact per modelled link + the rest
+    score: float = float("nan")  # what ranked it: log_contact weighed by links + the rest
 
 
 @dataclass
@@ -314,7 +321,7 @@ class _Objective:
         self.q_floor = np.full(shape, -np.inf)
         self.q_valid = np.zeros(shape, dtype=bool)
         links = np.array([max(1, len(tg.contacts.models)) for tg in grasps], dtype=np.float64)
-        self.per_link = links.mean() / links  # the contact term's weight (module docstring)
+        self.per_link = np.sqrt(links.mean() / links)  # the contact term's weight (module doc)
         for gi, qs in enumerate(queries):
             for c, qu in enumerate(qs):
                 self.q_link[gi, c], self.q_id[gi, c] = qu.link, qu.index
@@ -359,7 +366,7 @@ class _Objective:
         reject_below: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(total, contact, config, collision) per sample (M,); total is the score
-        (the contact term per modelled link, module docstring). With `reject_below`
+        (the contact term weighed by the grasp's links, module docstring). With `reject_below`
         (M,), samples whose score without the collision term is already below it
         (that term is <= 0) get collision -inf instead of being evaluated: the
         optimiser would reject them anyway (half of the objective's time)."""
@@ -420,8 +427,8 @@ def _draw_seeds(
 
 def _best_per_grasp(g: NDArray[np.intp], score: FloatArray, n: int) -> NDArray[np.intp]:
     """Rows of the n best seeds, each grasp keeping the same share n / len(g) of its
-    own (best first): a grasp whose peaks score low on this object still gets its
-    annealing samples (the cull between stages is what compares grasps)."""
+    own (best first): a grasp whose seeds score low on this object still gets its
+    annealing samples (only the final ranking compares grasps)."""
     rows = []
     for gi in np.unique(g):
         sel = np.flatnonzero(g == gi)
@@ -429,6 +436,21 @@ def _best_per_grasp(g: NDArray[np.intp], score: FloatArray, n: int) -> NDArray[n
         rows.append(sel[np.argsort(-score[sel], kind="stable")[:quota]])
     out = np.concatenate(rows)
     return np.sort(out[np.argsort(-score[out], kind="stable")[:n]])
+
+
+def _cull(
+    g: NDArray[np.intp], key: FloatArray, n: int
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The n samples that go on (best first) and the rows dropped: each grasp keeps
+    its share of its own best (`_best_per_grasp`). A cull across grasps let the
+    grasps whose seeds start near a peak crowd out those that climb to a higher
+    one: on the plum's cloud, with all eight grasps annealed together, the plum
+    envelope's samples were all dropped by the first halving (its best alone:
+    83 against the ball envelope's 53)."""
+    kept = _best_per_grasp(g, key, n)
+    kept = kept[np.argsort(-key[kept], kind="stable")]
+    dropped = np.setdiff1d(np.arange(g.shape[0]), kept, assume_unique=True)
+    return kept, dropped
 
 
 def _small_rotations(n: int, sigma: float, rng: np.random.Generator) -> FloatArray:
@@ -470,9 +492,10 @@ def generate_grasps(
     of which n_samples are annealed, the same share of each grasp's: the best by
     contact + configuration, those meeting the enclosure rule first (a pool of at
     most n_samples: all of them). halve_every: in every
-    stage but the last, after each `halve_every` steps only the better half (by
-    the best state reached) goes on, never fewer than the stage keeps at its end
-    (successive halving: hopeless samples stop costing steps); None: off.
+    stage but the last, after each `halve_every` steps only the better half of
+    each grasp's samples (by the best state reached) goes on, never fewer than
+    the stage keeps at its end (successive halving: hopeless samples stop
+    costing steps); None: off.
     enclosure: the object cloud's check; then a sample is returned only if its open
     hand's approach cuts the seen surface at most `enclosure.max_intrusion`, it
     ends at least `enclosure.min_clearance` above the support, some seen point
@@ -613,9 +636,8 @@ def generate_grasps(
             if halve_every and stage < stages - 1 and step and step % halve_every == 0:
                 half = max(n_keep, (g.shape[0] + 1) // 2)
                 if half < g.shape[0]:
-                    ranked = np.argsort(-rank_key(best_s, best_ok), kind="stable")
-                    shelve(ranked[half:])
-                    order = ranked[:half]
+                    order, dropped = _cull(g, rank_key(best_s, best_ok), half)
+                    shelve(dropped)
                     g, h_w, h_c, score = g[order], h_w[order], h_c[order], score[order]
                     best_w, best_c, best_s = best_w[order], best_c[order], best_s[order]
                     ok, best_ok = ok[order], best_ok[order]
@@ -658,9 +680,8 @@ def generate_grasps(
         rep.seconds.append(time.perf_counter() - ts)
         ts = time.perf_counter()
         if stage < stages - 1:
-            ranked = np.argsort(-rank_key(best_s, best_ok), kind="stable")
-            shelve(ranked[n_keep:])
-            order = ranked[:n_keep]
+            order, dropped = _cull(g, rank_key(best_s, best_ok), n_keep)
+            shelve(dropped)
             g, best_w, best_c, best_s = g[order], best_w[order], best_c[order], best_s[order]
             best_ok = best_ok[order]
             h_w, h_c, score, ok = best_w.copy(), best_c.copy(), best_s.copy(), best_ok.copy()

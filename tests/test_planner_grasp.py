@@ -215,13 +215,30 @@ def test_each_grasp_keeps_its_share_of_the_screened_seeds() -> None:
     assert set(score[rows[g[rows] == 1]]) == {36.0, 37.0, 38.0, 39.0}  # grasp 1's best
 
 
-def test_grasps_are_ranked_per_modelled_link(
+def test_the_annealing_culls_keep_each_grasps_share() -> None:
+    """Between stages (and at each halving) every grasp keeps the best of its own
+    samples: grasp 1's, all below grasp 0's, still climb on (on the plum's cloud
+    the plum envelope's samples, slow to climb, were all culled by the first
+    halving when the cull compared grasps)."""
+    from rpgrip.planner.grasp_optimisation import _cull
+
+    g = np.array([1, 0] * 50)
+    key = np.where(g == 0, 100.0, 0.0) + np.arange(100.0)
+    kept, dropped = _cull(g, key, 20)
+    assert sorted(g[kept].tolist()) == [0] * 10 + [1] * 10
+    assert list(key[kept]) == sorted(key[kept], reverse=True)  # best first
+    assert sorted(np.concatenate([kept, dropped]).tolist()) == list(range(100))
+    assert key[kept[g[kept] == 1]].min() > key[dropped[g[dropped] == 1]].max()
+
+
+def test_grasps_are_ranked_by_their_links_evidence(
     features: SurfaceFeatures, hand: HandModel, grasp: TrainedGrasp
 ) -> None:
-    """A grasp with twice the links (each model twice: twice the contact term)
-    does not win for that alone, as it would on eq. 6's raw product: the score
-    counts the contact term per modelled link (the same fit per link: the same
-    score), and the candidates come in its order."""
+    """A grasp with twice the links (each model twice: twice the contact term at
+    the same fit) counts sqrt(2) times the evidence, not twice, as on eq. 6's raw
+    product, nor the same, as the mean per link would (which let a two-link
+    grasp's best candidate win by its noise): the score weighs the contact term
+    by sqrt(n_mean / n_g), and the candidates come in its order."""
     twice = TrainedGrasp(
         replace(grasp.contacts, models=tuple(grasp.contacts.models) * 2),
         grasp.config, MOTOR, "twice",
@@ -230,12 +247,15 @@ def test_grasps_are_ranked_per_modelled_link(
     n = np.array([len(grasp.contacts.models), 2 * len(grasp.contacts.models)], dtype=float)
     for c in out:
         rest = c.log_config + c.log_collision
-        assert c.score == pytest.approx(c.log_contact * n.mean() / n[c.grasp] + rest)
+        assert c.score == pytest.approx(c.log_contact * np.sqrt(n.mean() / n[c.grasp]) + rest)
     assert [c.score for c in out] == sorted((c.score for c in out), reverse=True)
-    best = {gi: max(c.score for c in out if c.grasp == gi) for gi in (0, 1)}
-    assert abs(best[0] - best[1]) < 3.0, best  # the same fit per link
-    raw = {gi: max(c.log_likelihood for c in out if c.grasp == gi) for gi in (0, 1)}
-    assert raw[1] > raw[0] + 20.0, raw  # the raw product would always rank "twice" first
+    alone = generate_grasps([grasp], features, hand, np.random.default_rng(9), **FAST)[0]
+    assert out[0].grasp == 1  # more links at the same fit: more evidence
+    assert out[0].log_contact == pytest.approx(2 * alone.log_contact, abs=6.0)  # the same fit
+    margin = out[0].score - (alone.log_contact * np.sqrt(n.mean() / n[0]) + alone.log_config)
+    expected = (np.sqrt(2.0) - 1.0) * np.sqrt(n.mean() / n[0]) * alone.log_contact
+    assert margin == pytest.approx(expected, abs=4.0)  # sqrt(2) times the evidence
+    assert margin < out[0].log_contact - alone.log_contact - 10.0  # the raw product: twice
 
 
 def test_infeasible_everywhere_raises(
