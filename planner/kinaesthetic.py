@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.spec import N_JOINTS, N_RP
+from rpgrip.host.spec import N_FINGERS, N_FLEXION, N_JOINTS, N_RP
 from rpgrip.host.spec import joint_limits as spec_joint_limits
 from rpgrip.host.threads import worker_threads
 from rpgrip.planner.collision_model import DEFAULT_BETA, DEFAULT_MAX_DISTANCE, SoftCollisionModel
@@ -76,6 +76,12 @@ DEFAULT_ELITE_FRACTION = 0.1
 # demonstration whose only way out costs contact stays in (the plum envelope's
 # collision fell from 24 to 4.4, the others' to 0.04 or less).
 KEEP_MASS_SHARE = 1.0
+# ... and each finger at least this share of its own: the total alone let the
+# optimisation trade a finger's contact for more on the others (the seed-1
+# fingertip pinch's thumb went from 0.07 to 0, the brick pinch's far finger from
+# 0.09 to 0.01 on seed 0) and so lose the opposition the demonstration had: the
+# grasp was then refused, or learned as a pinch of two fingers side by side.
+KEEP_FINGER_SHARE = 0.5
 RIGID_TOL = 1e-6
 
 
@@ -329,6 +335,7 @@ def optimise_demonstration(
     seed: int = 0,
     name: str = "",
     keep_mass: float = KEEP_MASS_SHARE,
+    keep_finger: float = KEEP_FINGER_SHARE,
 ) -> KinaestheticResult:
     """Eq. 8: move the demonstration (h_w (4,4) palm pose in the world, h_c (14,))
     within `neighbourhood` to maximise the contact mass M^g minus zeta times the
@@ -336,7 +343,8 @@ def optimise_demonstration(
     (and `collision`, built from the features with `beta`, `max_distance` if not
     given). Object weights w_j are `weights` (uniform if None). `keep_mass`: only
     poses keeping at least this share of the demonstration's contact mass are
-    taken (KEEP_MASS_SHARE; 0: any)."""
+    taken (KEEP_MASS_SHARE; 0: any); `keep_finger`: and at least this share of
+    each finger's (KEEP_FINGER_SHARE; 0: any)."""
     t0 = time.perf_counter()
     if len(features) == 0:
         raise EmptyCloudError("the demonstration cloud has no surface features")
@@ -356,6 +364,7 @@ def optimise_demonstration(
     link_penalties = _LinkCollisions(coll, hand)
 
     floor = -np.inf  # the least contact mass a pose may have (keep_mass x the demonstration's)
+    finger_floor = np.full(N_FINGERS, -np.inf)  # and each finger (keep_finger x its own)
 
     def evaluate(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         hw, hc = space.poses(z)
@@ -363,17 +372,20 @@ def optimise_demonstration(
         m = contact_masses(features, poses, hand, weights=weights, delta=delta, lam=lam, tree=tree)
         w = link_penalties(poses)
         total = m.sum(axis=1)
-        obj = np.where(total >= floor, total - zeta * w.sum(axis=1), -np.inf)
+        kept = (total >= floor) & (_finger_masses(m) >= finger_floor).all(axis=1)
+        obj = np.where(kept, total - zeta * w.sum(axis=1), -np.inf)
         return obj, m, w
 
     rng = np.random.default_rng(seed)
     z0 = np.zeros((1, space.dim))
     obj0, m0, w0 = evaluate(z0)
-    if not 0.0 <= keep_mass <= 1.0:
+    if not (0.0 <= keep_mass <= 1.0 and 0.0 <= keep_finger <= 1.0):
         raise KinaestheticError(
-            f"keep_mass is a share of the demonstration's mass, got {keep_mass}"
+            "keep_mass and keep_finger are shares of the demonstration's masses, "
+            f"got {keep_mass}, {keep_finger}"
         )
     floor = keep_mass * float(m0[0].sum())
+    finger_floor = keep_finger * _finger_masses(m0)[0]
     best_z, best_obj, best_m, best_w = z0[0], float(obj0[0]), m0[0], w0[0]
     mean, std = np.zeros(space.dim), np.full(space.dim, init_std)
     n_elite = max(2, round(elite_fraction * samples))
@@ -413,6 +425,13 @@ def optimise_demonstration(
         name=name,
         evaluations=evaluations,
     )
+
+
+def _finger_masses(m: FloatArray) -> FloatArray:
+    """(M, L) link masses in the hand model's order (palm, then each finger's
+    N_FLEXION + 1 links) -> (M, N_FINGERS) per finger."""
+    per = N_FLEXION + 1
+    return np.asarray(m[:, 1 : 1 + N_FINGERS * per].reshape(m.shape[0], N_FINGERS, per).sum(axis=2))
 
 
 def kinaesthetic_report(results: Sequence[KinaestheticResult]) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from rpgrip.planner.errors import PlannerError
 from rpgrip.planner.features import SurfaceFeatures, compute_features
 from rpgrip.planner.hand import HandModel
 from rpgrip.planner.kinaesthetic import (
+    KEEP_FINGER_SHARE,
     KEEP_MASS_SHARE,
     KinaestheticError,
     KinaestheticResult,
@@ -89,6 +90,41 @@ def test_the_correction_never_costs_contact(
     assert whole.total_collision_after > sunk.total_collision_after  # it had to stay in
     with pytest.raises(KinaestheticError, match="share"):
         optimise_demonstration(features, np.eye(4), np.zeros(14), hand, keep_mass=1.5)
+
+
+def _finger_balls(features_of: dict[str, tuple[float, int]], hand: HandModel) -> SurfaceFeatures:
+    """8 mm balls, one off each named fingertip pad of the open hand: link name ->
+    (gap from the pad, points)."""
+    links = hand.world_link_poses(np.eye(4)[None], np.zeros((1, 14)))[0]
+    rng = np.random.default_rng(1)
+    balls = []
+    for name, (gap, n) in features_of.items():
+        k = hand.link_index(name)
+        pad = hand.centres[k] + np.array([hand.half_extents[k][0] + gap + 0.008, 0.0, 0.0])
+        d = rng.normal(size=(n, 3))
+        balls.append(links[k][:3, :3] @ pad + links[k][:3, 3]
+                     + 0.008 * d / np.linalg.norm(d, axis=1, keepdims=True))  # fmt: skip
+    return compute_features(np.vstack(balls), CAMERA)
+
+
+def test_no_finger_gives_its_contact_to_the_others(hand: HandModel) -> None:
+    """The total mass kept, the optimisation would buy more on the thumb with the
+    other fingers' contact (here it leaves finger 1 with none: the grasp's
+    opposition lost); keep_finger holds each finger to its share of its own."""
+    from rpgrip.planner.kinaesthetic import _finger_masses
+
+    f = _finger_balls({"f0_l4": (0.003, 3000), "f1_l4": (0.003, 3000), "f2_l4": (0.006, 400)}, hand)
+    kw = {"seed": 3, **FAST}
+    free = optimise_demonstration(f, np.eye(4), np.zeros(14), hand, keep_finger=0.0, **kw)
+    before = _finger_masses(free.masses_before[None])[0]
+    assert (before > 0.03).all(), before  # every finger touches in the demonstration
+    assert _finger_masses(free.masses_after[None])[0][1] < 0.1 * before[1]
+    held = optimise_demonstration(f, np.eye(4), np.zeros(14), hand, **kw)
+    after = _finger_masses(held.masses_after[None])[0]
+    assert KEEP_FINGER_SHARE == 0.5 and (after >= 0.5 * before).all(), (before, after)
+    assert held.mass_after >= held.mass_before
+    with pytest.raises(KinaestheticError, match="share"):
+        optimise_demonstration(f, np.eye(4), np.zeros(14), hand, keep_finger=-0.1)
 
 
 def test_result_inside_neighbourhood_and_limits(
