@@ -92,13 +92,13 @@ def test_the_correction_never_costs_contact(
         optimise_demonstration(features, np.eye(4), np.zeros(14), hand, keep_mass=1.5)
 
 
-def _finger_balls(features_of: dict[str, tuple[float, int]], hand: HandModel) -> SurfaceFeatures:
+def _finger_balls(balls_at: dict[str, tuple[float, int]], hand: HandModel) -> SurfaceFeatures:
     """8 mm balls, one off each named fingertip pad of the open hand: link name ->
     (gap from the pad, points)."""
     links = hand.world_link_poses(np.eye(4)[None], np.zeros((1, 14)))[0]
     rng = np.random.default_rng(1)
     balls = []
-    for name, (gap, n) in features_of.items():
+    for name, (gap, n) in balls_at.items():
         k = hand.link_index(name)
         pad = hand.centres[k] + np.array([hand.half_extents[k][0] + gap + 0.008, 0.0, 0.0])
         d = rng.normal(size=(n, 3))
