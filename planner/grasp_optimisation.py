@@ -31,9 +31,8 @@ query densities Q_i (eq. 5) of its links are built; then
    first on 11 of the 20 test objects, fruit and cups among them. (Scaling all
    of J, as this module once did, multiplies the configuration term too, ~20
    nats for every grasp, and lets a one-link grasp win.) Candidates carry
-   both. The
-   enclosure rule below is what stops an envelope (or a pinch) from being
-   placed over an object;
+   both. The enclosure rule below is what stops an envelope (or a pinch) from
+   being placed over an object;
 3. staged simulated annealing over all samples at once (numpy batches):
    Metropolis moves of h_w position, h_w orientation (about the palm origin)
    and h_c, with a temperature and step sizes falling geometrically; at the end
@@ -321,7 +320,7 @@ class _Objective:
         self.q_floor = np.full(shape, -np.inf)
         self.q_valid = np.zeros(shape, dtype=bool)
         links = np.array([max(1, len(tg.contacts.models)) for tg in grasps], dtype=np.float64)
-        self.per_link = np.sqrt(links.mean() / links)  # the contact term's weight (module doc)
+        self.contact_weight = np.sqrt(links.mean() / links)  # per grasp (module docstring)
         for gi, qs in enumerate(queries):
             for c, qu in enumerate(qs):
                 self.q_link[gi, c], self.q_id[gi, c] = qu.link, qu.index
@@ -374,7 +373,7 @@ class _Objective:
         links = self.hand.world_link_poses(h_w, h_c)  # (M, L, 4, 4)
         config = self.config(g, h_c)
         contact = self.contact(g, links)
-        scaled = contact * self.per_link[g]
+        scaled = contact * self.contact_weight[g]
         coll = np.zeros(m)
         if self.collision is not None:
             rows = np.arange(m)
@@ -727,7 +726,7 @@ def generate_grasps(
                 h_w=best_w[i].copy(),
                 h_c=best_c[i].copy(),
                 log_likelihood=float(con[k] + cfg[k] + coll[k]),
-                score=float(con[k] * obj.per_link[gi] + cfg[k] + coll[k]),
+                score=float(con[k] * obj.contact_weight[gi] + cfg[k] + coll[k]),
                 log_contact=float(con[k]),
                 log_config=float(cfg[k]),
                 log_collision=float(coll[k]),

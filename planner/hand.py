@@ -83,6 +83,16 @@ class HandModel:
         except ValueError:
             raise HandError(f"no link {name!r}; links are {', '.join(self.names)}") from None
 
+    def finger_sums(self, per_link: ArrayLike) -> FloatArray:
+        """(..., L) values per link in this model's order -> (..., N_FINGERS) their
+        sums over each finger's links (the palm counts for none)."""
+        v = np.asarray(per_link, dtype=np.float64)
+        if v.shape[-1:] != (self.n_links,):
+            raise HandError(f"need a last axis of {self.n_links} links, got {v.shape}")
+        per = N_FLEXION + 1
+        fingers = v[..., 1 : 1 + N_FINGERS * per].reshape(*v.shape[:-1], N_FINGERS, per)
+        return np.asarray(fingers.sum(axis=-1))
+
     def link_poses(self, h_c: ArrayLike) -> FloatArray:
         """palm_T_link for all links: h_c (..., 14) -> (..., L, 4, 4)."""
         hc = np.asarray(h_c, dtype=np.float64)

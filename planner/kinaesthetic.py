@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from rpgrip.host.spec import N_FINGERS, N_FLEXION, N_JOINTS, N_RP
+from rpgrip.host.spec import N_FINGERS, N_JOINTS, N_RP
 from rpgrip.host.spec import joint_limits as spec_joint_limits
 from rpgrip.host.threads import worker_threads
 from rpgrip.planner.collision_model import DEFAULT_BETA, DEFAULT_MAX_DISTANCE, SoftCollisionModel
@@ -372,7 +372,7 @@ def optimise_demonstration(
         m = contact_masses(features, poses, hand, weights=weights, delta=delta, lam=lam, tree=tree)
         w = link_penalties(poses)
         total = m.sum(axis=1)
-        kept = (total >= floor) & (_finger_masses(m) >= finger_floor).all(axis=1)
+        kept = (total >= floor) & (hand.finger_sums(m) >= finger_floor).all(axis=1)
         obj = np.where(kept, total - zeta * w.sum(axis=1), -np.inf)
         return obj, m, w
 
@@ -385,7 +385,7 @@ def optimise_demonstration(
             f"got {keep_mass}, {keep_finger}"
         )
     floor = keep_mass * float(m0[0].sum())
-    finger_floor = keep_finger * _finger_masses(m0)[0]
+    finger_floor = keep_finger * hand.finger_sums(m0[0])
     best_z, best_obj, best_m, best_w = z0[0], float(obj0[0]), m0[0], w0[0]
     mean, std = np.zeros(space.dim), np.full(space.dim, init_std)
     n_elite = max(2, round(elite_fraction * samples))
@@ -425,13 +425,6 @@ def optimise_demonstration(
         name=name,
         evaluations=evaluations,
     )
-
-
-def _finger_masses(m: FloatArray) -> FloatArray:
-    """(M, L) link masses in the hand model's order (palm, then each finger's
-    N_FLEXION + 1 links) -> (M, N_FINGERS) per finger."""
-    per = N_FLEXION + 1
-    return np.asarray(m[:, 1 : 1 + N_FINGERS * per].reshape(m.shape[0], N_FINGERS, per).sum(axis=2))
 
 
 def kinaesthetic_report(results: Sequence[KinaestheticResult]) -> dict[str, Any]:

@@ -366,8 +366,8 @@ def learn_model(
         if optimise:
             # The hand is moved against the whole scan: one view hides the far
             # side, and against it the optimisation pulls the hand onto what is
-            # seen (the cup envelope's thumb 2 cm into the cup, the marker pinch
-            # left with one contact model, on the thumb).
+            # seen (the marker pinch was left with one contact model, on the
+            # thumb; against the whole scan it keeps three).
             res = optimise_demonstration(whole, h_w, h_c, hand, seed=seed + i, name=name)
             results.append(res)
             h_w, h_c = res.h_w, res.h_c

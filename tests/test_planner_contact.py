@@ -17,7 +17,7 @@ from rpgrip.planner.contact_model import (
 )
 from rpgrip.planner.errors import EmptyCloudError
 from rpgrip.planner.features import SurfaceFeatures, compute_features
-from rpgrip.planner.hand import HandModel
+from rpgrip.planner.hand import HandError, HandModel
 from rpgrip.planner.query import query_density
 
 # An ellipsoid (distinct axes, seen from one side: no rotational symmetry left)
@@ -49,6 +49,17 @@ def test_hand_geometry_shapes(hand: HandModel, demo: np.ndarray) -> None:
     # Every surface point is on its link's box surface.
     sd = hand.signed_distance(demo, pts[None])[0]
     assert np.abs(sd[hand.point_link, np.arange(len(pts))]).max() < 1e-9
+
+
+def test_finger_sums_group_the_links_by_their_names(hand: HandModel) -> None:
+    """finger_sums adds each finger's links (named f<m>_...) and leaves the palm out."""
+    values = np.arange(1.0, hand.n_links + 1.0)
+    expected = [sum(v for n, v in zip(hand.names, values, strict=True) if n.startswith(f"f{m}_"))
+                for m in range(3)]  # fmt: skip
+    assert hand.finger_sums(values).tolist() == expected
+    assert hand.finger_sums(np.tile(values, (4, 1))).shape == (4, 3)
+    with pytest.raises(HandError, match="16 links"):
+        hand.finger_sums(values[:-1])
 
 
 def test_contact_models_only_for_touching_links(

@@ -111,16 +111,14 @@ def test_no_finger_gives_its_contact_to_the_others(hand: HandModel) -> None:
     """The total mass kept, the optimisation would buy more on the thumb with the
     other fingers' contact (here it leaves finger 1 with none: the grasp's
     opposition lost); keep_finger holds each finger to its share of its own."""
-    from rpgrip.planner.kinaesthetic import _finger_masses
-
     f = _finger_balls({"f0_l4": (0.003, 3000), "f1_l4": (0.003, 3000), "f2_l4": (0.006, 400)}, hand)
     kw = {"seed": 3, **FAST}
     free = optimise_demonstration(f, np.eye(4), np.zeros(14), hand, keep_finger=0.0, **kw)
-    before = _finger_masses(free.masses_before[None])[0]
+    before = hand.finger_sums(free.masses_before)
     assert (before > 0.03).all(), before  # every finger touches in the demonstration
-    assert _finger_masses(free.masses_after[None])[0][1] < 0.1 * before[1]
+    assert hand.finger_sums(free.masses_after)[1] < 0.1 * before[1]
     held = optimise_demonstration(f, np.eye(4), np.zeros(14), hand, **kw)
-    after = _finger_masses(held.masses_after[None])[0]
+    after = hand.finger_sums(held.masses_after)
     assert KEEP_FINGER_SHARE == 0.5 and (after >= 0.5 * before).all(), (before, after)
     assert held.mass_after >= held.mass_before
     with pytest.raises(KinaestheticError, match="share"):
